@@ -1,0 +1,79 @@
+"""PrefLab's web side: ``create_app`` builds the Flask app (blueprints, database, security headers)."""
+
+from __future__ import annotations
+
+from datetime import timedelta
+from pathlib import Path
+
+from flask import Flask, jsonify, request
+from werkzeug.exceptions import HTTPException
+
+from app.config import Settings
+
+ROOT = Path(__file__).resolve().parent.parent
+
+CSP = (
+    "default-src 'self'; media-src 'self'; img-src 'self' data:; script-src 'self'; style-src 'self'; "
+    "object-src 'none'; base-uri 'self'; form-action 'self'; frame-ancestors 'none'"
+)
+
+
+def create_app(settings: Settings | dict | None = None) -> Flask:
+    """The app for ``settings`` (a ``Settings``, a dict of overrides, or None: from the environment)."""
+    if not isinstance(settings, Settings):
+        settings = Settings.from_env(**(settings or {}))
+    settings = settings.resolved()
+    app = Flask(
+        __name__,
+        instance_path=str(settings.instance_path),
+        template_folder=str(ROOT / "templates"),
+        static_folder=str(ROOT / "static"),
+    )
+    app.config.update(
+        PREFLAB=settings,
+        SECRET_KEY=settings.secret_key,
+        SESSION_COOKIE_HTTPONLY=True,
+        SESSION_COOKIE_SAMESITE="Lax",
+        SESSION_COOKIE_SECURE=settings.secure_cookies,
+        SESSION_COOKIE_NAME="preflab_session",
+        PERMANENT_SESSION_LIFETIME=timedelta(hours=settings.session_hours),
+        MAX_CONTENT_LENGTH=settings.max_request_bytes,
+        MAX_FORM_MEMORY_SIZE=settings.max_request_bytes,
+    )
+
+    from app import annotate, auth, db, media, research
+
+    db.init_app(app, settings.database_url, settings.sqlite_busy_ms)
+    app.extensions["preflab.login_limiter"] = auth.LoginLimiter(
+        settings.login_attempts, settings.login_window_seconds, settings.clock
+    )
+
+    @app.before_request
+    def _body_caps():
+        if request.endpoint == "research.import_":
+            request.max_content_length = app.config["PREFLAB"].max_import_bytes
+
+    app.before_request(auth.guard)
+    app.context_processor(lambda: {"csrf_token": auth.csrf_token, "current_user": auth.current_user})
+    for bp in (auth.bp, annotate.bp, research.bp, media.bp):
+        app.register_blueprint(bp)
+
+    @app.get("/healthz")
+    def healthz():
+        return jsonify({"ok": True})
+
+    @app.errorhandler(HTTPException)
+    def _json_error(exc: HTTPException):
+        return jsonify({"error": exc.description or exc.name}), exc.code
+
+    @app.after_request
+    def _security_headers(resp):
+        resp.headers.setdefault("Content-Security-Policy", CSP)
+        resp.headers["X-Content-Type-Options"] = "nosniff"
+        resp.headers["X-Frame-Options"] = "DENY"
+        resp.headers["Referrer-Policy"] = "same-origin"
+        if request.path.startswith("/api/") or request.endpoint in ("auth.login", "research.export"):
+            resp.headers.setdefault("Cache-Control", "no-store")
+        return resp
+
+    return app

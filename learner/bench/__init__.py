@@ -1,0 +1,1 @@
+"""Headless benchmarks: the full loop, reward learning alone, SAC update cost."""

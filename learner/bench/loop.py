@@ -1,0 +1,136 @@
+"""`preflab bench loop`: full PEBBLE(+SSL) runs in oracle mode, several (method, seed) runs in parallel.
+
+Writes ``metrics.jsonl`` (one record per episode and per feedback session, tagged with method and
+seed), ``summary.json`` (final returns, labels, throughput per run and per method) and ``curves.png``.
+Runs that share one invocation share the machine, so their throughput ratios are measured fairly.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from learner.bench.plots import plot_curves
+from learner.config import RunConfig, apply_overrides, preset
+from learner.envs import ENVS
+
+
+def make_config(env: str, method: str, seed: int, steps: int, budget: int | None, preset_name: str,
+                overrides: list[str], threads: int) -> RunConfig:
+    """The run's config: preset for the env, then the command's fields, then ``--set`` overrides."""
+    cfg = preset(preset_name, env)
+    loop = replace(cfg.loop, method=method, seed=seed, steps=steps, threads=threads,
+                   budget=cfg.loop.budget if budget is None else budget)
+    return apply_overrides(replace(cfg, loop=loop), overrides)
+
+
+_progress = None  # the parent's shared step counter, set in each pool process by _init_worker
+
+
+def _init_worker(counter) -> None:
+    global _progress
+    _progress = counter
+
+
+def _worker(cfg: RunConfig, part: str) -> dict:
+    # Imported in the child so that each process sets up torch threads and GL on its own.
+    from learner.loop import Learner
+    from learner.metrics import JsonlSink
+
+    sink = JsonlSink(part, method=cfg.loop.method, seed=cfg.loop.seed)
+    learner = Learner(cfg, sink=sink)
+    t0 = time.perf_counter()
+    done = 0
+
+    def tick(n: int) -> None:
+        nonlocal done
+        done += n
+        if done % 100 == 0 and _progress is not None:
+            with _progress.get_lock():
+                _progress.value += 100
+
+    learner.run(progress=tick)
+    wall = time.perf_counter() - t0
+    sink.close()
+    return {
+        "method": cfg.loop.method, "seed": cfg.loop.seed, "steps": learner.step_count,
+        "wall_s": wall, "steps_per_s": learner.step_count / wall, "labels_used": learner.labels_used,
+        "reward_accuracy": learner.last_accuracy, "timings_s": learner.timings,
+    }
+
+
+def _summarise(records: list[dict], runs: list[dict]) -> dict:
+    episodes = [r for r in records if r.get("event") == "episode"]
+    per_run = []
+    for run in runs:
+        mine = [r for r in episodes if r["method"] == run["method"] and r["seed"] == run["seed"]]
+        last = mine[-5:]
+        per_run.append({
+            **run,
+            "final_return": float(np.mean([r["episode_return"] for r in last])) if last else None,
+            "final_success": float(np.mean([r["success"] for r in last])) if last else None,
+        })
+    by_method: dict[str, dict] = {}
+    for m in dict.fromkeys(r["method"] for r in per_run):
+        rs = [r for r in per_run if r["method"] == m]
+        finals = [r["final_return"] for r in rs if r["final_return"] is not None]
+        by_method[m] = {
+            "steps_per_s": float(np.mean([r["steps_per_s"] for r in rs])),
+            "final_return_mean": float(np.mean(finals)) if finals else None,
+            "final_return_std": float(np.std(finals)) if finals else None,
+            "final_success_mean": float(np.mean([r["final_success"] or 0.0 for r in rs])),
+            "labels_used": int(np.mean([r["labels_used"] for r in rs])),
+        }
+    summary: dict = {"runs": per_run, "methods": by_method}
+    if "sac" in by_method:
+        base = by_method["sac"]["steps_per_s"]
+        summary["overhead_vs_sac"] = {m: base / v["steps_per_s"] for m, v in by_method.items() if m != "sac"}
+    return summary
+
+
+def bench_loop(env: str, methods: list[str], steps: int, budget: int | None, seeds: list[int], out: str | Path,
+               preset_name: str = "cpu", overrides: list[str] | None = None, jobs: int = 0,
+               show_progress: bool = True) -> dict:
+    """Run every (method, seed) and write metrics.jsonl, summary.json and curves.png into ``out``."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = [(m, s) for s in seeds for m in methods]
+    jobs = jobs or min(len(runs), os.cpu_count() or 1)
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    configs = [make_config(env, m, s, steps, budget, preset_name, overrides or [], threads) for m, s in runs]
+    parts = [out / f".part-{m}-{s}.jsonl" for m, s in runs]
+    for p in parts:
+        p.unlink(missing_ok=True)
+    ctx = mp.get_context("spawn")
+    counter = ctx.Value("q", 0)
+    with ctx.Pool(jobs, initializer=_init_worker, initargs=(counter,)) as pool, tqdm(total=steps * len(runs), unit="step", disable=not show_progress) as bar:
+        pending = [pool.apply_async(_worker, (c, str(p))) for c, p in zip(configs, parts)]
+        while not all(r.ready() for r in pending):
+            time.sleep(0.5)
+            bar.n = counter.value
+            bar.refresh()
+        results = [r.get() for r in pending]
+        bar.n = steps * len(runs)
+        bar.refresh()
+    records = [json.loads(line) for p in parts for line in p.read_text().splitlines()]
+    tmp = out / "metrics.jsonl.tmp"
+    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+    os.replace(tmp, out / "metrics.jsonl")
+    for p in parts:
+        p.unlink()
+    summary = {"env": env, "preset": preset_name, "steps": steps, "seeds": seeds, "jobs": jobs,
+               "threads_per_job": threads, "config": configs[0].as_dict(), **_summarise(records, results)}
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    os.replace(tmp, out / "summary.json")
+    key = "success" if ENVS[env].family == "metaworld" else "episode_return"
+    plot_curves(records, out / "curves.png", title=f"{env} ({preset_name} preset)", key=key)
+    return summary

@@ -1,0 +1,225 @@
+"""One environment interface over DeepMind Control and Meta-World v3.
+
+Every env steps with actions in [-1, 1], reports the true (task) reward and, for Meta-World, success,
+and exposes its MuJoCo physics state so that stored segments can be replayed off-screen later.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+# dm_control and mujoco pick their GL backend when first imported; EGL works headless through Mesa.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402  (must follow the MUJOCO_GL default above)
+
+# What a stored physics state holds: enough to redraw the scene (qpos, mocap) and to resume (qvel, act).
+STATE_SPEC = int(
+    mujoco.mjtState.mjSTATE_TIME
+    | mujoco.mjtState.mjSTATE_QPOS
+    | mujoco.mjtState.mjSTATE_QVEL
+    | mujoco.mjtState.mjSTATE_ACT
+    | mujoco.mjtState.mjSTATE_MOCAP_POS
+    | mujoco.mjtState.mjSTATE_MOCAP_QUAT
+)
+
+
+@dataclass(frozen=True)
+class EnvInfo:
+    """Static facts about a named env."""
+
+    family: str  # "dmc" or "metaworld"
+    task: tuple[str, str] | str  # (domain, task) for dm_control, the v3 env name for Meta-World
+    episode_length: int  # steps; the paper's setups: DMC 1000, Meta-World 500
+    camera: str  # camera used for clips shown to annotators, the same for every clip of the env
+    # Meta-World's corner camera has its up axis pointing at the floor (xyaxes y = -0.2 -0.2 -1): the image
+    # is rotated 180 degrees, not mirrored, so it is turned back by reversing both rows and columns.
+    flip_vertical: bool = False
+
+
+ENVS: dict[str, EnvInfo] = {
+    "walker_walk": EnvInfo("dmc", ("walker", "walk"), 1000, "side"),
+    "quadruped_walk": EnvInfo("dmc", ("quadruped", "walk"), 1000, "y"),
+    "cheetah_run": EnvInfo("dmc", ("cheetah", "run"), 1000, "side"),
+    "cartpole_swingup": EnvInfo("dmc", ("cartpole", "swingup"), 1000, "fixed"),
+    "button-press": EnvInfo("metaworld", "button-press-v3", 500, "corner", flip_vertical=True),
+    "window-open": EnvInfo("metaworld", "window-open-v3", 500, "corner", flip_vertical=True),
+    "drawer-open": EnvInfo("metaworld", "drawer-open-v3", 500, "corner", flip_vertical=True),
+    "door-open": EnvInfo("metaworld", "door-open-v3", 500, "corner", flip_vertical=True),
+}
+ENV_NAMES = tuple(ENVS)
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Scene flags for off-screen rendering; shadows and reflections cost 3-8x in software GL."""
+
+    shadows: bool = False
+    reflections: bool = False
+    skybox: bool = True
+    camera: str | None = None  # None: the env's own camera (EnvInfo.camera)
+
+
+class Step(NamedTuple):
+    """What one env step returns."""
+
+    obs: np.ndarray  # (obs_dim,) float32
+    reward: float  # the true task reward
+    terminated: bool  # a true terminal state (never in these tasks, kept for the interface)
+    truncated: bool  # the episode hit its time limit
+    success: bool  # Meta-World's success flag; always False for dm_control
+
+
+class Env:
+    """Base class: the common reset/step/physics_state/render surface over one MuJoCo model."""
+
+    def __init__(self, name: str, info: EnvInfo):
+        self.name = name
+        self.info = info
+        self.episode_length = info.episode_length
+        self._render_data: Any = None
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._t = 0
+
+    # Subclasses provide these three plus obs_dim/act_dim.
+    def _model_data(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        raise NotImplementedError
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Start an episode; ``seed`` reseeds the env's initial-state randomness."""
+        raise NotImplementedError
+
+    def step(self, action: np.ndarray) -> Step:
+        """Apply ``action`` (clipped to [-1, 1]) for one control step."""
+        raise NotImplementedError
+
+    def physics_state(self) -> np.ndarray:
+        """The MuJoCo state (time, qpos, qvel, act, mocap) of the current step, float64."""
+        model, data = self._model_data()
+        state = np.empty(mujoco.mj_stateSize(model, STATE_SPEC))
+        mujoco.mj_getState(model, data, state, STATE_SPEC)
+        return state
+
+    @property
+    def state_dim(self) -> int:
+        """Length of ``physics_state()``."""
+        return int(mujoco.mj_stateSize(self._model_data()[0], STATE_SPEC))
+
+    def render(
+        self, states: np.ndarray, width: int = 256, height: int = 256, options: RenderOptions | None = None
+    ) -> np.ndarray:
+        """Replay stored physics states off-screen; returns (T, height, width, 3) uint8, top row first.
+
+        The live simulation is untouched: states are set on a private MjData, and one renderer per
+        frame size is created once and reused.
+        """
+        opts = options or RenderOptions()
+        model, _ = self._model_data()
+        if self._render_data is None:
+            self._render_data = mujoco.MjData(model)
+        data = self._render_data
+        renderer = self._renderers.get((width, height))
+        if renderer is None:
+            renderer = mujoco.Renderer(model, height=height, width=width)
+            self._renderers[(width, height)] = renderer
+        camera = opts.camera or self.info.camera
+        states = np.atleast_2d(np.asarray(states, dtype=np.float64))
+        frames = np.empty((len(states), height, width, 3), dtype=np.uint8)
+        for i, state in enumerate(states):
+            mujoco.mj_setState(model, data, state, STATE_SPEC)
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=camera)
+            flags = renderer.scene.flags
+            flags[mujoco.mjtRndFlag.mjRND_SHADOW] = opts.shadows
+            flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = opts.reflections
+            flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = opts.skybox
+            renderer.render(out=frames[i])
+        return np.ascontiguousarray(frames[:, ::-1, ::-1]) if self.info.flip_vertical else frames
+
+    def close(self) -> None:
+        """Free the off-screen renderers."""
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
+
+
+class DMCEnv(Env):
+    """A dm_control suite task; observations are the task's dict flattened in its own order."""
+
+    def __init__(self, name: str, info: EnvInfo, seed: int):
+        super().__init__(name, info)
+        from dm_control import suite  # imported here so MUJOCO_GL is settled first
+
+        domain, task = info.task
+        self._env = suite.load(domain, task, task_kwargs={"random": seed}, visualize_reward=False)
+        spec = self._env.action_spec()
+        self._act_low, self._act_high = spec.minimum, spec.maximum
+        self.act_dim = int(np.prod(spec.shape))
+        self.obs_dim = int(sum(np.prod(v.shape) for v in self._env.observation_spec().values()))
+
+    def _model_data(self):
+        return self._env.physics.model.ptr, self._env.physics.data.ptr
+
+    @staticmethod
+    def _flat(observation) -> np.ndarray:
+        return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in observation.values()])
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        if seed is not None:
+            # dm_control draws initial states from task.random; reseeding it makes reset(seed) repeatable.
+            self._env.task.random.seed(seed)
+        self._t = 0
+        return self._flat(self._env.reset().observation)
+
+    def step(self, action: np.ndarray) -> Step:
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        # Map [-1, 1] onto the actuators' range (it is [-1, 1] already for these tasks).
+        a = self._act_low + (a + 1.0) * 0.5 * (self._act_high - self._act_low)
+        ts = self._env.step(a)
+        self._t += 1
+        truncated = ts.last() or self._t >= self.episode_length
+        return Step(self._flat(ts.observation), float(ts.reward or 0.0), False, truncated, False)
+
+
+class MetaWorldEnv(Env):
+    """A Meta-World v3 task, goal observable, with the goal fixed by the seed (as in PEBBLE/SURF)."""
+
+    def __init__(self, name: str, info: EnvInfo, seed: int):
+        super().__init__(name, info)
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+        cls = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{info.task}-goal-observable"]
+        self._env = cls(seed=seed)
+        self.obs_dim = int(self._env.observation_space.shape[0])
+        self.act_dim = int(self._env.action_space.shape[0])
+
+    def _model_data(self):
+        return self._env.model, self._env.data
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        self._t = 0
+        obs, _ = self._env.reset(seed=seed)
+        return np.asarray(obs, dtype=np.float32)
+
+    def step(self, action: np.ndarray) -> Step:
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        obs, reward, terminated, truncated, info = self._env.step(a)
+        self._t += 1
+        truncated = bool(truncated) or self._t >= self.episode_length
+        return Step(
+            np.asarray(obs, dtype=np.float32), float(reward), bool(terminated), truncated,
+            bool(info.get("success", 0.0) > 0.5),
+        )
+
+
+def make_env(name: str, seed: int = 0) -> Env:
+    """Build the named env (see ``ENV_NAMES``) with its randomness seeded by ``seed``."""
+    info = ENVS.get(name)
+    if info is None:
+        raise ValueError(f"unknown env {name!r}; choose one of {', '.join(ENV_NAMES)}")
+    cls = DMCEnv if info.family == "dmc" else MetaWorldEnv
+    return cls(name, info, seed)
