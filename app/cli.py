@@ -7,6 +7,7 @@ import sys
 import click
 
 from app.cli_bench import bench_group
+from app.cli_data import COMMANDS as DATA_COMMANDS
 
 
 @click.group()
@@ -16,6 +17,8 @@ def cli() -> None:
 
 
 cli.add_command(bench_group)
+for _command in DATA_COMMANDS:
+    cli.add_command(_command)
 
 
 def main() -> None:

@@ -7,6 +7,7 @@ import sys
 
 import click
 
+from app.bench_render import render_command
 from learner.envs import ENV_NAMES
 
 
@@ -65,3 +66,6 @@ def loop_command(env, method, steps, budget, seeds, out, preset_name, overrides,
         click.echo(f"update {row['hidden_dim']}x{row['hidden_depth']} batch {row['batch_size']}: "
                    f"ours {row['ours_ms']:.1f} ms, SB3 {row['sb3_ms']} ms")
     sys.stdout.flush()
+
+
+bench_group.add_command(render_command)

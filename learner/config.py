@@ -9,6 +9,7 @@ from dataclasses import dataclass, field, fields, replace
 from learner.envs import ENVS
 from learner.reward_model import RewardConfig
 from learner.sac import SACConfig
+from learner.semi import SemiConfig
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,10 @@ class LoopConfig:
     """Held-out oracle-labeled pairs drawn at each session to measure reward-model accuracy."""
     checkpoint_every: int = 10_000
     """Env steps between checkpoints (used when the loop runs under the app)."""
+    checkpoint_keep: int = 3
+    """Newest checkpoints kept on disk."""
+    poll_every: int = 50
+    """Env steps between polls for a person's answers while queries are outstanding."""
     unsup_k: int = 5
     """k of the k-NN state-entropy estimate (PEBBLE)."""
     threads: int = 0
@@ -62,6 +67,7 @@ class RunConfig:
     loop: LoopConfig = field(default_factory=LoopConfig)
     sac: SACConfig = field(default_factory=SACConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    semi: SemiConfig = field(default_factory=SemiConfig)
 
     def sections(self) -> dict[str, object]:
         """Component configs by section name (the prefix in ``--set section.key=value``)."""

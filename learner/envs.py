@@ -38,7 +38,7 @@ class EnvInfo:
     camera: str  # camera used for clips shown to annotators, the same for every clip of the env
     # Meta-World's corner camera has its up axis pointing at the floor (xyaxes y = -0.2 -0.2 -1): the image
     # is rotated 180 degrees, not mirrored, so it is turned back by reversing both rows and columns.
-    flip_vertical: bool = False
+    rotate_180: bool = False
 
 
 ENVS: dict[str, EnvInfo] = {
@@ -46,10 +46,10 @@ ENVS: dict[str, EnvInfo] = {
     "quadruped_walk": EnvInfo("dmc", ("quadruped", "walk"), 1000, "y"),
     "cheetah_run": EnvInfo("dmc", ("cheetah", "run"), 1000, "side"),
     "cartpole_swingup": EnvInfo("dmc", ("cartpole", "swingup"), 1000, "fixed"),
-    "button-press": EnvInfo("metaworld", "button-press-v3", 500, "corner", flip_vertical=True),
-    "window-open": EnvInfo("metaworld", "window-open-v3", 500, "corner", flip_vertical=True),
-    "drawer-open": EnvInfo("metaworld", "drawer-open-v3", 500, "corner", flip_vertical=True),
-    "door-open": EnvInfo("metaworld", "door-open-v3", 500, "corner", flip_vertical=True),
+    "button-press": EnvInfo("metaworld", "button-press-v3", 500, "corner", rotate_180=True),
+    "window-open": EnvInfo("metaworld", "window-open-v3", 500, "corner", rotate_180=True),
+    "drawer-open": EnvInfo("metaworld", "drawer-open-v3", 500, "corner", rotate_180=True),
+    "door-open": EnvInfo("metaworld", "door-open-v3", 500, "corner", rotate_180=True),
 }
 ENV_NAMES = tuple(ENVS)
 
@@ -62,6 +62,8 @@ class RenderOptions:
     reflections: bool = False
     skybox: bool = True
     camera: str | None = None  # None: the env's own camera (EnvInfo.camera)
+    msaa: int | None = None  # off-screen multisamples; None: the model's (4); 0 is ~2.5x faster on llvmpipe
+    shadow_size: int | None = None  # shadow-map side in texels; None keeps the model's (2048-4096)
 
 
 class Step(NamedTuple):
@@ -82,7 +84,7 @@ class Env:
         self.info = info
         self.episode_length = info.episode_length
         self._render_data: Any = None
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._renderers: dict[tuple, mujoco.Renderer] = {}
         self._t = 0
 
     # Subclasses provide these three plus obs_dim/act_dim.
@@ -122,10 +124,21 @@ class Env:
         if self._render_data is None:
             self._render_data = mujoco.MjData(model)
         data = self._render_data
-        renderer = self._renderers.get((width, height))
+        key = (width, height, opts.msaa, opts.shadow_size)
+        renderer = self._renderers.get(key)
         if renderer is None:
-            renderer = mujoco.Renderer(model, height=height, width=width)
-            self._renderers[(width, height)] = renderer
+            # The GL context reads these when it is made; the model's own values are put back after.
+            quality = model.vis.quality
+            saved = quality.offsamples, quality.shadowsize
+            if opts.msaa is not None:
+                quality.offsamples = opts.msaa
+            if opts.shadow_size is not None:
+                quality.shadowsize = opts.shadow_size
+            try:
+                renderer = mujoco.Renderer(model, height=height, width=width)
+            finally:
+                quality.offsamples, quality.shadowsize = saved
+            self._renderers[key] = renderer
         camera = opts.camera or self.info.camera
         states = np.atleast_2d(np.asarray(states, dtype=np.float64))
         frames = np.empty((len(states), height, width, 3), dtype=np.uint8)
@@ -138,7 +151,7 @@ class Env:
             flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = opts.reflections
             flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = opts.skybox
             renderer.render(out=frames[i])
-        return np.ascontiguousarray(frames[:, ::-1, ::-1]) if self.info.flip_vertical else frames
+        return np.ascontiguousarray(frames[:, ::-1, ::-1]) if self.info.rotate_180 else frames
 
     def close(self) -> None:
         """Free the off-screen renderers."""

@@ -1,7 +1,9 @@
 """The PEBBLE(+SSL) training loop: explore, pre-train on state entropy, ask for feedback, relabel, SAC.
 
 Read top to bottom: ``Learner.step`` is one environment step and everything scheduled at it. The loop
-talks to the outside world only through a ``Teacher`` (labels pairs) and a ``MetricsSink``.
+talks to the outside world only through a teacher (scripted, or a person behind the query protocol)
+and a ``MetricsSink``. A person answers late: meanwhile the agent keeps stepping and updating with
+the current reward (the state-entropy reward until the first labels arrive).
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ import math
 import random
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,7 +24,10 @@ from learner.queries import select_queries
 from learner.replay import ReplayBuffer
 from learner.reward_model import RewardEnsemble
 from learner.sac import SAC
-from learner.teachers import ScriptedTeacher, Teacher, TeacherConfig, make_teacher, segment_margin
+from learner.semi import train_reward, unlabeled_ratio_for
+from learner.teachers import (
+    QueryTeacher, ScriptedTeacher, Teacher, TeacherConfig, as_query_teacher, make_teacher, segment_margin,
+)
 from learner.types import PairBatch, concat_pairs
 from learner.unsup import StateEntropyReward
 
@@ -50,7 +56,8 @@ def memory_available() -> int | None:
 class Learner:
     """One run: env, replay buffer, SAC agent, reward ensemble, teacher, counters."""
 
-    def __init__(self, cfg: RunConfig, teacher: Teacher | None = None, sink: MetricsSink | None = None):
+    def __init__(self, cfg: RunConfig, teacher: Teacher | QueryTeacher | None = None,
+                 sink: MetricsSink | None = None, checkpoint_dir: str | Path | None = None):
         lc = cfg.loop
         if lc.method not in METHODS:
             raise ValueError(f"unknown method {lc.method!r}; choose one of {', '.join(METHODS)}")
@@ -75,19 +82,24 @@ class Learner:
             RewardEnsemble(self.env.obs_dim, self.env.act_dim, cfg.reward, seed=lc.seed)
             if self.uses_feedback else None
         )
-        self.teacher = teacher if teacher is not None else make_teacher(lc.teacher, seed=lc.seed)
+        self.teacher = as_query_teacher(teacher if teacher is not None else make_teacher(lc.teacher, lc.seed))
         self.oracle = ScriptedTeacher(TeacherConfig(), seed=lc.seed + 1)  # held-out accuracy only
         self.sink = sink or NullSink()
+        self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         self.entropy_reward = StateEntropyReward(k=lc.unsup_k)
         self.labeled: PairBatch | None = None
         self.labels = np.zeros(0, np.float32)
+        self.pending: dict[str, PairBatch] = {}  # query id -> the one pair asked, until answered
         # Counters (all part of a checkpoint).
         self.step_count = 0
         self.episode = 0
         self.episode_return = 0.0
         self.episode_success = False
-        self.labels_used = 0
+        self.labels_asked = 0  # queries posted; the budget caps this
+        self.labels_used = 0  # answers received (skips included, as B-Pref counts them)
         self.sessions = 0
+        self.fits = 0
+        self.unfitted = 0  # answers not yet used by a fit
         self.recent_returns: list[float] = []  # last 10 episodes: B-Pref scales skip/equal thresholds by them
         self.last_accuracy = math.nan
         self.obs = self.env.reset(seed=lc.seed)
@@ -101,6 +113,11 @@ class Learner:
         lc = self.cfg.loop
         return lc.seed_steps + (lc.unsup_steps if self.uses_feedback else 0)
 
+    @property
+    def outstanding(self) -> int:
+        """Queries asked but not answered yet."""
+        return len(self.pending)
+
     def _act(self) -> np.ndarray:
         if self.step_count < self.cfg.loop.seed_steps:
             return self.rng.uniform(-1.0, 1.0, self.env.act_dim).astype(np.float32)
@@ -108,41 +125,86 @@ class Learner:
 
     def _update(self) -> dict[str, float]:
         batch = self.buffer.sample(self.cfg.sac.batch_size, self.rng)
-        if self.step_count < self.learning_starts:
-            # Unsupervised pre-training: reward is the k-NN state entropy among stored states.
+        if self.uses_feedback and self.fits == 0:
+            # Pre-training (and waiting for the first labels): k-NN state entropy among stored states.
             r = self.entropy_reward(batch.next_obs, self.buffer.obs[: self.buffer.size])
             batch = batch._replace(rewards=r)
         return self.agent.update(batch)
 
-    def feedback_session(self) -> dict[str, float]:
-        """Query the teacher, refit the reward ensemble, relabel the whole buffer."""
+    def ask(self) -> int:
+        """Post one session's queries (uniform the first time, then ``query_scheme``); returns how many."""
         lc = self.cfg.loop
         assert self.reward_model is not None
-        n = min(lc.queries_per_session, lc.budget - self.labels_used)
+        n = min(lc.queries_per_session, lc.budget - self.labels_asked)
         pool = self.buffer.sample_pairs(n * lc.large_batch, lc.segment_length, self.rng)
         scheme = "uniform" if self.sessions == 0 else lc.query_scheme
-        set_margin = getattr(self.teacher, "set_margin", None)
+        queries = pool.take(select_queries(scheme, pool, n, self.reward_model, self.rng))
+        set_margin = getattr(getattr(self.teacher, "teacher", self.teacher), "set_margin", None)
         if set_margin is not None and self.recent_returns:
             set_margin(segment_margin(np.array(self.recent_returns), self.env.episode_length, lc.segment_length))
-        queries = pool.take(select_queries(scheme, pool, n, self.reward_model, self.rng))
-        y = np.asarray(self.teacher.label(queries), np.float32)
-        self.labels_used += len(y)
+        ids = self.teacher.submit(queries)
+        for i, qid in enumerate(ids):
+            self.pending[qid] = queries.take(np.array([i]))
+        self.labels_asked += n
         self.sessions += 1
-        self._add_labels(queries, y)
-        fit = self.train_reward()
+        return n
+
+    def collect(self) -> int:
+        """Move arrived answers into the labeled set; returns how many arrived."""
+        answers = self.teacher.poll()
+        if not answers:
+            return 0
+        unknown = [qid for qid, _ in answers if qid not in self.pending]
+        if unknown:  # posted by a run that crashed before checkpointing them: the teacher still has them
+            fetched = self.teacher.fetch(unknown)
+            self.labels_asked += len(unknown)  # they were asked all the same: they count to the budget
+            for i, qid in enumerate(unknown):
+                self.pending[qid] = fetched.take(np.array([i]))
+        pairs = concat_pairs([self.pending.pop(qid) for qid, _ in answers])
+        y = np.array([v for _, v in answers], np.float32)
+        self.labeled = pairs if self.labeled is None else concat_pairs([self.labeled, pairs])
+        self.labels = np.concatenate([self.labels, y])
+        self.labels_used += len(y)
+        self.unfitted += len(y)
+        return len(y)
+
+    def train_reward(self) -> dict:
+        """Fit the reward ensemble on the labels so far with the configured method, then relabel."""
+        lc = self.cfg.loop
+        assert self.reward_model is not None and self.labeled is not None
+        unlabeled = None
+        if lc.method != "pebble":
+            n_u = unlabeled_ratio_for(lc.budget, self.cfg.semi) * len(self.labels)
+            unlabeled = self.buffer.sample_pairs(n_u, lc.segment_length, self.rng)
+        fit = train_reward(lc.method, self.reward_model, self.labeled, self.labels, unlabeled,
+                           self.cfg.semi, self.rng)
         self.buffer.relabel(self.reward_model.predict)
         held = self.buffer.sample_pairs(lc.eval_pairs, lc.segment_length, self.rng)
         self.last_accuracy = self.reward_model.accuracy(held, self.oracle.label(held))
+        self.fits += 1
+        self.unfitted = 0
         return {**fit, "reward_accuracy": self.last_accuracy, "labels_used": self.labels_used}
 
-    def _add_labels(self, pairs: PairBatch, y: np.ndarray) -> None:
-        self.labeled = pairs if self.labeled is None else concat_pairs([self.labeled, pairs])
-        self.labels = np.concatenate([self.labels, y])
-
-    def train_reward(self) -> dict[str, float]:
-        """Fit the reward ensemble on the labels so far with the configured method."""
-        assert self.reward_model is not None and self.labeled is not None
-        return self.reward_model.fit(self.labeled, self.labels, self.rng)
+    def _feedback(self) -> None:
+        lc = self.cfg.loop
+        s = self.step_count
+        at_session = s >= self.learning_starts and (s - self.learning_starts) % lc.feedback_every == 0
+        if at_session and self.labels_asked < lc.budget and not self.pending:
+            self.ask()
+            self.sink.write({"event": "waiting", "env_step": s, "outstanding": self.outstanding})
+        if self.pending and (at_session or s % lc.poll_every == 0):
+            if self.collect() and self.pending:
+                self.sink.write({"event": "waiting", "env_step": s, "outstanding": self.outstanding})
+        # Refit once a session is fully answered, or at a session point with some answers waiting.
+        if self.unfitted and (not self.pending or at_session):
+            first = self.fits == 0
+            info = self.train_reward()
+            self.sink.write({"event": "feedback", "env_step": s, **_jsonable(info)})
+            if first:
+                # PEBBLE: forget the entropy-trained critic, then catch up on the learned reward.
+                self.agent.reset_critic()
+                for _ in range(lc.reset_update):
+                    self._update()
 
     # ----- the loop -----
 
@@ -150,20 +212,10 @@ class Learner:
         """One env step, with whatever learning is scheduled at it."""
         lc = self.cfg.loop
         t0 = time.perf_counter()
-        s = self.step_count
-        if self.uses_feedback and s >= self.learning_starts and self.labels_used < lc.budget and (
-            s == self.learning_starts or (s - self.learning_starts) % lc.feedback_every == 0
-        ):
-            first = self.sessions == 0
-            info = self.feedback_session()
-            self.sink.write({"event": "feedback", "env_step": s, **info})
-            if first:
-                # PEBBLE: forget the entropy-trained critic, then catch up on the learned reward.
-                self.agent.reset_critic()
-                for _ in range(lc.reset_update):
-                    self._update()
+        if self.uses_feedback:
+            self._feedback()
         t1 = time.perf_counter()
-        if s >= lc.seed_steps:
+        if self.step_count >= lc.seed_steps:
             self._update()
         t2 = time.perf_counter()
 
@@ -172,10 +224,10 @@ class Learner:
         res = self.env.step(action)
         if self.reward_model is None:
             r_hat = res.reward  # plain SAC learns from the true reward
-        elif self.sessions:
+        elif self.fits:
             r_hat = float(self.reward_model.predict(self.obs[None], action[None])[0])
         else:
-            r_hat = 0.0  # pre-training: SAC's reward is the intrinsic one, computed per batch
+            r_hat = 0.0  # relabeled at the first fit; until then SAC uses the intrinsic reward
         self.buffer.add(self.obs, action, r_hat, res.reward, res.obs, res.terminated, res.success, state,
                         self.episode)
         self.episode_return += res.reward
@@ -186,7 +238,7 @@ class Learner:
             self.sink.write({
                 "event": "episode", "env_step": self.step_count, "episode": self.episode,
                 "episode_return": self.episode_return, "success": float(self.episode_success),
-                "labels_used": self.labels_used, "reward_accuracy": self.last_accuracy,
+                "labels_used": self.labels_used, "reward_accuracy": _nan_to_none(self.last_accuracy),
             })
             self.recent_returns = [*self.recent_returns[-9:], self.episode_return]
             self.episode += 1
@@ -197,12 +249,61 @@ class Learner:
         self.timings["update"] += t2 - t1
         self.timings["env"] += t3 - t2
 
-    def run(self, steps: int | None = None, progress: Callable[[int], None] | None = None) -> None:
-        """Step until ``steps`` (default: the config's) env steps in total have been taken."""
+    def run(self, steps: int | None = None, progress: Callable[[int], None] | None = None,
+            should_stop: Callable[[], bool] | None = None) -> None:
+        """Step until ``steps`` (default: the config's) env steps in total, or until ``should_stop()``.
+
+        With a checkpoint folder, saves every ``checkpoint_every`` steps and once more on the way out.
+        """
         end = self.cfg.loop.steps if steps is None else steps
+        every = self.cfg.loop.checkpoint_every
         while self.step_count < end:
+            if should_stop is not None and should_stop():
+                break
             self.step()
             if progress is not None:
                 progress(1)
+            if self.checkpoint_dir is not None and every and self.step_count % every == 0:
+                self.save_checkpoint()
+        if self.checkpoint_dir is not None:
+            self.save_checkpoint()
+
+    # ----- checkpoints (the (de)serialisation lives in learner/loop_state.py) -----
+
+    def save_checkpoint(self) -> Path:
+        """Write a checkpoint of everything needed to resume; returns its folder."""
+        from learner.loop_state import save
+
+        assert self.checkpoint_dir is not None, "this learner has no checkpoint folder"
+        return save(self, self.checkpoint_dir)
+
+    @classmethod
+    def resume(cls, cfg: RunConfig, checkpoint_dir: str | Path, teacher: Teacher | QueryTeacher | None = None,
+               sink: MetricsSink | None = None) -> Learner:
+        """A learner restored from the newest complete checkpoint in the folder, else a fresh one."""
+        from learner.checkpoint import latest_checkpoint
+        from learner.loop_state import restore
+
+        learner = cls(cfg, teacher=teacher, sink=sink, checkpoint_dir=checkpoint_dir)
+        path = latest_checkpoint(checkpoint_dir)
+        if path is not None:
+            restore(learner, path)
+        return learner
 
 
+def _nan_to_none(x: float) -> float | None:
+    return None if isinstance(x, float) and math.isnan(x) else x
+
+
+def _jsonable(info: dict) -> dict:
+    """Metric values as JSON-ready numbers and lists (numpy arrays and NaN included)."""
+    out = {}
+    for k, v in info.items():
+        if isinstance(v, np.ndarray):
+            v = v.tolist()
+        elif isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, (dict, list)) and k in ("iterations", "teacher_fit"):
+            continue  # nested per-round detail stays out of the flat metrics stream
+        out[k] = _nan_to_none(v) if isinstance(v, float) else v
+    return out

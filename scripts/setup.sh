@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 pkgs=(libegl1 libgl1 libgl1-mesa-dri libegl-mesa0 libosmesa6 ffmpeg)
 extras=""
 if [[ "${1:-}" == "--test" ]]; then
-  pkgs+=(chromium fonts-liberation)
+  pkgs+=(chromium fonts-liberation postgresql)
   extras="[test]"
 fi
 

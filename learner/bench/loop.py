@@ -58,10 +58,11 @@ def _worker(cfg: RunConfig, part: str) -> dict:
     learner.run(progress=tick)
     wall = time.perf_counter() - t0
     sink.close()
+    acc = learner.last_accuracy
     return {
         "method": cfg.loop.method, "seed": cfg.loop.seed, "steps": learner.step_count,
         "wall_s": wall, "steps_per_s": learner.step_count / wall, "labels_used": learner.labels_used,
-        "reward_accuracy": learner.last_accuracy, "timings_s": learner.timings,
+        "reward_accuracy": None if acc != acc else acc, "timings_s": learner.timings,  # NaN is not JSON
     }
 
 

@@ -1,0 +1,193 @@
+"""All SQL tables of PrefLab (sqlmodel). Timestamps are aware UTC (``app.config.utcnow``).
+
+Ids of runs and pairs are strings.
+
+Other parts rely on these names: the human teacher writes ``Pair`` rows and reads ``Label`` rows, the
+render worker fills the ``render_*`` and ``*_clip`` fields, the learner's metrics sink inserts
+``Metric`` rows and its STRAPPER step writes ``PseudoLabelRound`` / ``PseudoLabel`` rows.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import JSON, CheckConstraint, Column, Index, LargeBinary, UniqueConstraint, text
+from sqlmodel import Field, SQLModel
+
+from app.config import utcnow
+
+TEACHERS = ("human", "oracle", "mixed")
+RUN_STATUSES = ("created", "running", "stopped", "finished", "failed")
+RENDER_STATUSES = ("pending", "rendering", "ready", "failed", "imported")
+CHOICES = ("left", "right", "equal", "skip")
+LABEL_SOURCES = ("human", "oracle")
+ROLES = ("annotator", "researcher")
+
+
+def _in(column: str, values: tuple[str, ...]) -> str:
+    return f"{column} IN ({', '.join(repr(v) for v in values)})"
+
+
+class Run(SQLModel, table=True):
+    """One training run of the learner; its status is the switch the supervisor watches."""
+
+    __tablename__ = "runs"
+    __table_args__ = (
+        CheckConstraint(_in("teacher", TEACHERS), name="ck_runs_teacher"),
+        CheckConstraint(_in("status", RUN_STATUSES), name="ck_runs_status"),
+    )
+
+    id: str = Field(primary_key=True)
+    env: str
+    method: str
+    teacher: str = "human"
+    status: str = "created"
+    budget: int = 0
+    labels_used: int = 0
+    env_steps: int = 0
+    audit_fraction: float = 0.1  # "mixed": share of pairs an oracle also labels, for audit
+    config_json: str = "{}"
+    error: str | None = None  # traceback text when status is "failed"
+    waiting_labels: int = 0  # queries the learner asked and still waits for ("waiting for N labels")
+    created_at: datetime = Field(default_factory=utcnow)
+    updated_at: datetime = Field(default_factory=utcnow)
+
+
+class Annotator(SQLModel, table=True):
+    """A person who logs in: annotators label, researchers also manage runs and data."""
+
+    __tablename__ = "annotators"
+    __table_args__ = (CheckConstraint(_in("role", ROLES), name="ck_annotators_role"),)
+
+    id: int | None = Field(default=None, primary_key=True)
+    name: str = Field(unique=True, index=True)
+    role: str = "annotator"
+    password_hash: str = ""  # empty: cannot log in (e.g. a name that only arrived by import)
+    created_at: datetime = Field(default_factory=utcnow)
+
+
+class Pair(SQLModel, table=True):
+    """Two segments to compare, their clips once rendered, and who is labeling them now."""
+
+    __tablename__ = "pairs"
+    __table_args__ = (
+        Index("ix_pairs_queue", "render_status", "created_at", "id"),  # walk the queue in order, stop early
+        Index("ix_pairs_reserved", "reserved_by", "reserved_until"),  # "my live reservation" lookups
+    )
+
+    id: str = Field(primary_key=True)  # the pair_id of the JSONL contract
+    run_id: str = Field(foreign_key="runs.id", index=True)
+    env: str
+    segment_length: int
+    payload: bytes = Field(sa_column=Column(LargeBinary, nullable=False))  # app.payload.encode_payload
+    tags: list[str] = Field(default_factory=list, sa_column=Column(JSON, nullable=False))
+    meta: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
+    created_at: datetime = Field(default_factory=utcnow)
+    # rendering (the render worker's fields)
+    render_status: str = Field(default="pending", index=True)
+    render_lease_until: datetime | None = None
+    render_worker: str | None = None
+    render_attempts: int = 0
+    render_error: str | None = None
+    fps: int | None = None
+    left_clip: str | None = None  # media file names (MP4 / H.264)
+    right_clip: str | None = None
+    left_clip_webm: str | None = None
+    right_clip_webm: str | None = None
+    # labeling
+    labels_wanted: int = 1  # redundancy k
+    labels_count: int = 0  # human labels so far (skips count: the annotator answered)
+    reserved_by: int | None = Field(default=None, foreign_key="annotators.id")
+    reserved_until: datetime | None = None
+    shown_at: datetime | None = None  # when the current reservation handed the pair out
+
+
+class Label(SQLModel, table=True):
+    """One answer about one pair: from a person (``annotator_id``) or from the oracle (``oracle_spec``)."""
+
+    __tablename__ = "labels"
+    __table_args__ = (
+        UniqueConstraint("pair_id", "annotator_id", name="uq_labels_pair_annotator"),
+        Index(
+            "uq_labels_pair_oracle",
+            "pair_id",
+            unique=True,
+            sqlite_where=text("annotator_id IS NULL"),
+            postgresql_where=text("annotator_id IS NULL"),
+        ),
+        CheckConstraint(_in("choice", CHOICES), name="ck_labels_choice"),
+        CheckConstraint(_in("source", LABEL_SOURCES), name="ck_labels_source"),
+    )
+
+    id: int | None = Field(default=None, primary_key=True)  # increasing: consumers poll "id > last seen"
+    pair_id: str = Field(foreign_key="pairs.id", index=True)
+    annotator_id: int | None = Field(default=None, foreign_key="annotators.id", index=True)
+    source: str = "human"
+    oracle_spec: str | None = None  # e.g. "scripted(beta=inf)" for oracle labels
+    choice: str
+    created_at: datetime = Field(default_factory=utcnow, index=True)
+    response_ms: int | None = None
+
+
+class Metric(SQLModel, table=True):
+    """One point of a run's learning curve, inserted by the learner's metrics sink."""
+
+    __tablename__ = "metrics"
+
+    id: int | None = Field(default=None, primary_key=True)
+    run_id: str = Field(foreign_key="runs.id", index=True)
+    env_step: int
+    labels_used: int = 0
+    episode_return: float | None = None
+    success: float | None = None
+    reward_accuracy: float | None = None
+    created_at: datetime = Field(default_factory=utcnow)
+
+
+class PseudoLabelRound(SQLModel, table=True):
+    """A STRAPPER pseudo-labeling round: teacher confidences and how many passed the threshold."""
+
+    __tablename__ = "pseudo_label_rounds"
+    __table_args__ = (UniqueConstraint("run_id", "round", name="uq_pseudo_rounds_run_round"),)
+
+    id: int | None = Field(default=None, primary_key=True)
+    run_id: str = Field(foreign_key="runs.id", index=True)
+    round: int
+    n_candidates: int
+    n_passed: int
+    threshold: float
+    histogram: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
+    """``{"edges": [...], "counts": [...]}`` of teacher confidence max(p, 1-p)."""
+    created_at: datetime = Field(default_factory=utcnow)
+
+
+class PseudoLabel(SQLModel, table=True):
+    """A pseudo-label, kept apart from ``Label`` so human exports never include it (RELIABILITY 15)."""
+
+    __tablename__ = "pseudo_labels"
+
+    id: int | None = Field(default=None, primary_key=True)
+    round_id: int = Field(foreign_key="pseudo_label_rounds.id", index=True)
+    segment_ref: str  # buffer indices of the two segments, e.g. "1200:4050"
+    prob_left: float
+    passed: bool = False
+
+
+class LearnerLease(SQLModel, table=True):
+    """The one learner process allowed to train a run (RELIABILITY 21): renewed by heartbeat, expires.
+
+    A second learner for the run refuses to start while ``expires_at`` is in the future; a dead one's
+    lease simply runs out (or its supervisor, who saw it die, deletes it).
+    """
+
+    __tablename__ = "learner_leases"
+
+    run_id: str = Field(foreign_key="runs.id", primary_key=True)
+    holder: str  # "host:pid" of the learner process
+    pid: int | None = None
+    started_at: datetime = Field(default_factory=utcnow)
+    heartbeat_at: datetime = Field(default_factory=utcnow)
+    expires_at: datetime = Field(default_factory=utcnow)
+    resumed_step: int | None = None  # env steps of the checkpoint it resumed from (0: a fresh learner)
+    resumed_labels: int | None = None  # labels_used of that checkpoint

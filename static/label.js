@@ -1,0 +1,225 @@
+// The labeling page: two clips played in sync, answers by button or key, next pair preloaded, undo.
+const $ = (id) => document.getElementById(id);
+const csrf = document.querySelector('meta[name="csrf-token"]').content;
+const root = $("labeler");
+const UNDO_MS = Number(root.dataset.undoSeconds) * 1000;
+const NAMES = { left: "Left", right: "Right", equal: "Equal", skip: "Can't tell" };
+const KEYS = {
+  ArrowLeft: "left", ArrowRight: "right", ArrowUp: "equal", "=": "equal",
+  s: "skip", S: "skip", ArrowDown: "skip",
+};
+
+let deck = []; // [{pair, left, right}] — deck[0] is on screen, deck[1] preloaded
+let playing = true;
+let speed = 1;
+let shownAt = 0;
+let busy = false;
+let last = null; // {pairId, until}
+let undoTimer = 0;
+let emptyTimer = 0;
+
+async function api(method, url, body) {
+  const opts = { method, headers: { "X-CSRFToken": csrf, Accept: "application/json" }, credentials: "same-origin" };
+  if (body !== undefined) {
+    opts.headers["Content-Type"] = "application/json";
+    opts.body = JSON.stringify(body);
+  }
+  const resp = await fetch(url, opts);
+  if (resp.status === 401) window.location.assign("/login?next=/");
+  const data = resp.status === 204 ? null : await resp.json().catch(() => null);
+  return { status: resp.status, data };
+}
+
+function makeVideo(mp4, webm) {
+  const v = document.createElement("video");
+  v.muted = true;
+  v.playsInline = true;
+  v.preload = "auto";
+  for (const [src, type] of [[mp4, 'video/mp4; codecs="avc1.42E01E"'], [webm, "video/webm"]]) {
+    if (!src) continue;
+    const s = document.createElement("source");
+    s.src = src;
+    s.type = type;
+    v.appendChild(s);
+  }
+  v.load();
+  return v;
+}
+
+function makeCard(pair) {
+  const card = { pair, left: makeVideo(pair.left_url, pair.left_webm_url), right: makeVideo(pair.right_url, pair.right_webm_url) };
+  $("preload").append(card.left, card.right);
+  return card;
+}
+
+function current() { return deck[0]; }
+
+async function fetchPair() {
+  const exclude = deck.map((c) => c.pair.pair_id).join(",");
+  const { status, data } = await api("GET", "/api/pairs/next" + (exclude ? "?exclude=" + encodeURIComponent(exclude) : ""));
+  return status === 200 ? data : null;
+}
+
+async function fillDeck() {
+  while (deck.length < 2) {
+    const pair = await fetchPair();
+    if (!pair) break;
+    deck.push(makeCard(pair));
+    if (deck.length === 1) show();
+  }
+  if (deck.length === 0) showEmpty();
+}
+
+function showEmpty() {
+  $("empty").hidden = false;
+  $("clips").hidden = $("transport").hidden = $("answers").hidden = true;
+  clearTimeout(emptyTimer);
+  emptyTimer = setTimeout(() => fillDeck(), 4000);
+}
+
+function show() {
+  const card = current();
+  $("empty").hidden = true;
+  $("clips").hidden = $("transport").hidden = $("answers").hidden = false;
+  $("left-slot").replaceChildren(card.left);
+  $("right-slot").replaceChildren(card.right);
+  root.dataset.pairId = card.pair.pair_id;
+  for (const v of [card.left, card.right]) {
+    v.playbackRate = speed;
+    v.currentTime = 0;
+  }
+  shownAt = performance.now();
+  if (playing) playBoth();
+}
+
+function videos() { const c = current(); return c ? [c.left, c.right] : []; }
+
+function playBoth() {
+  for (const v of videos()) v.play().catch(() => {});
+}
+
+function togglePlay() {
+  playing = !playing;
+  $("play-label").textContent = playing ? "Pause" : "Play";
+  if (playing) playBoth(); else for (const v of videos()) v.pause();
+}
+
+function setSpeed(rate) {
+  speed = rate;
+  for (const v of videos()) v.playbackRate = rate;
+  for (const b of document.querySelectorAll("[data-speed]")) b.classList.toggle("on", Number(b.dataset.speed) === rate);
+}
+
+function seekBoth(t) { for (const v of videos()) v.currentTime = t; }
+
+// Left clip is the clock: the right one follows within a frame; both restart together at the end.
+function tick() {
+  const card = current();
+  if (card && card.left.readyState >= 2) {
+    const [a, b] = [card.left, card.right];
+    const frame = 1 / (card.pair.fps || 30);
+    const dur = Math.min(a.duration || 0, b.duration || a.duration || 0);
+    if (dur && (a.ended || b.ended || a.currentTime >= dur - frame / 2)) {
+      seekBoth(0);
+      if (playing) playBoth();
+    } else if (Math.abs(b.currentTime - a.currentTime) > frame / 2 && b.readyState >= 2) {
+      b.currentTime = a.currentTime;
+    }
+    if (playing && a.paused && !a.seeking) playBoth();
+    if (dur) $("scrub").value = String(Math.round((a.currentTime / dur) * 1000));
+    $("time").textContent = `${a.currentTime.toFixed(1)} / ${dur.toFixed(1)} s`;
+  }
+  requestAnimationFrame(tick);
+}
+
+async function answer(choice) {
+  const card = current();
+  if (!card || busy) return;
+  busy = true;
+  root.classList.add("busy");
+  const ms = Math.round(performance.now() - shownAt);
+  try {
+    const { status, data } = await api("POST", `/api/pairs/${encodeURIComponent(card.pair.pair_id)}/label`, { choice, response_ms: ms });
+    if (status === 201) {
+      say(`Saved: ${NAMES[choice]}.`, true);
+      last = { pairId: card.pair.pair_id, until: Date.now() + UNDO_MS };
+    } else {
+      say((data && data.error) || `Not saved (${status}).`, false);
+    }
+    if (status === 201 || status === 409 || status === 404) advance();
+  } finally {
+    busy = false;
+    root.classList.remove("busy");
+  }
+}
+
+function advance() {
+  const done = deck.shift();
+  if (done) done.left.remove(), done.right.remove();
+  if (deck.length) show();
+  fillDeck();
+  refreshProgress();
+}
+
+async function undo() {
+  if (!last || Date.now() > last.until || busy) return;
+  busy = true;
+  try {
+    const { status, data } = await api("POST", `/api/pairs/${encodeURIComponent(last.pairId)}/undo`);
+    if (status === 200) {
+      const dropped = deck.splice(1); // keep the deck at two: the undone pair, then the one on screen
+      for (const c of dropped) c.left.remove(), c.right.remove();
+      deck.unshift(makeCard(data));
+      show();
+      say("Answer taken back — answer this pair again.", false);
+      last = null;
+      refreshProgress();
+    } else {
+      say((data && data.error) || "Could not undo.", false);
+    }
+  } finally {
+    busy = false;
+  }
+}
+
+function say(text, canUndo) {
+  $("status-text").textContent = text;
+  $("undo").hidden = !canUndo;
+  clearTimeout(undoTimer);
+  if (canUndo) undoTimer = setTimeout(() => { $("undo").hidden = true; }, UNDO_MS);
+}
+
+async function refreshProgress() {
+  const { status, data } = await api("GET", "/api/me/progress");
+  if (status === 200) {
+    const left = data.queue_left === 1 ? "1 pair" : `${data.queue_left} pairs`;
+    $("progress").textContent = `Today: ${data.done_today} labeled · ${left} left in the queue`;
+  }
+}
+
+document.addEventListener("keydown", (e) => {
+  if (e.ctrlKey || e.metaKey || e.altKey) return;
+  if (e.target instanceof HTMLInputElement && e.target.type !== "range") return;
+  let handled = true;
+  if (KEYS[e.key]) answer(KEYS[e.key]);
+  else if (e.key === " ") togglePlay();
+  else if (e.key === "u" || e.key === "U") undo();
+  else if (e.key === "1") setSpeed(0.5);
+  else if (e.key === "2") setSpeed(1);
+  else if (e.key === "3") setSpeed(2);
+  else handled = false;
+  if (handled) e.preventDefault();
+});
+
+for (const b of document.querySelectorAll("[data-choice]")) b.addEventListener("click", () => answer(b.dataset.choice));
+for (const b of document.querySelectorAll("[data-speed]")) b.addEventListener("click", () => setSpeed(Number(b.dataset.speed)));
+$("play").addEventListener("click", togglePlay);
+$("undo").addEventListener("click", undo);
+$("scrub").addEventListener("input", (e) => {
+  const v = current() && current().left;
+  if (v && v.duration) seekBoth((Number(e.target.value) / 1000) * v.duration);
+});
+
+refreshProgress();
+fillDeck();
+requestAnimationFrame(tick);

@@ -1,0 +1,181 @@
+// Researcher dashboard: runs table and controls, live curves from Metric rows, pseudo-labels, agreement.
+const $ = (id) => document.getElementById(id);
+const csrf = document.querySelector('meta[name="csrf-token"]').content;
+const POLL_MS = 5000;
+
+let selected = null; // run id whose curves are plotted
+let points = []; // metric rows of the selected run
+let lastMetric = 0;
+
+async function api(method, url, body, raw) {
+  const headers = { "X-CSRFToken": csrf, Accept: "application/json" };
+  if (body !== undefined && !raw) headers["Content-Type"] = "application/json";
+  const resp = await fetch(url, { method, headers, credentials: "same-origin", body: raw ? body : body === undefined ? undefined : JSON.stringify(body) });
+  const data = await resp.json().catch(() => null);
+  return { status: resp.status, data };
+}
+
+function cell(text) { const td = document.createElement("td"); td.textContent = text; return td; }
+
+function button(label, onClick) {
+  const b = document.createElement("button");
+  b.type = "button";
+  b.textContent = label;
+  b.addEventListener("click", onClick);
+  return b;
+}
+
+async function loadRuns() {
+  const { status, data } = await api("GET", "/api/runs");
+  if (status !== 200) return;
+  const body = $("runs").tBodies[0];
+  body.replaceChildren(...data.map(runRow));
+  if (!selected && data.length) selectRun(data[0].run_id);
+}
+
+function runRow(run) {
+  const tr = document.createElement("tr");
+  if (run.run_id === selected) tr.classList.add("selected");
+  const teacher = document.createElement("select");
+  for (const t of ["human", "oracle", "mixed"]) teacher.add(new Option(t, t, false, t === run.teacher));
+  teacher.addEventListener("change", () => act("PUT", `/api/runs/${run.run_id}/teacher`, { teacher: teacher.value }));
+  const tdTeacher = document.createElement("td");
+  tdTeacher.append(teacher);
+  const status = cell(run.status);
+  status.className = "run-" + run.status;
+  if (run.error) status.title = run.error;
+  const actions = document.createElement("td");
+  actions.append(
+    button("Start", () => act("POST", `/api/runs/${run.run_id}/start`)),
+    button("Stop", () => act("POST", `/api/runs/${run.run_id}/stop`)),
+    button("Plot", () => selectRun(run.run_id)),
+  );
+  tr.append(cell(run.run_id), cell(run.env), cell(run.method), tdTeacher, status,
+    cell(`${run.labels_used} / ${run.budget}`), cell(run.env_steps.toLocaleString()), actions);
+  return tr;
+}
+
+async function act(method, url, body) {
+  const { status, data } = await api(method, url, body);
+  $("run-status").textContent = status < 300 ? `Run ${data.run_id}: ${data.status}, teacher ${data.teacher}.` : data.error;
+  loadRuns();
+}
+
+function selectRun(id) {
+  selected = id;
+  points = [];
+  lastMetric = 0;
+  $("plot-run").textContent = `(run ${id})`;
+  $("export-link").href = `/export.jsonl?run=${encodeURIComponent(id)}`;
+  $("export-human").href = `/export.jsonl?run=${encodeURIComponent(id)}&source=human`;
+  loadRuns();
+  refresh();
+}
+
+// A line chart on a canvas: axes with min/max ticks, one series, no library (CSP allows none).
+function lineChart(canvas, xs, ys, yFixed) {
+  const ctx = canvas.getContext("2d");
+  const W = canvas.width, H = canvas.height, P = 36;
+  ctx.clearRect(0, 0, W, H);
+  ctx.font = "11px system-ui, sans-serif";
+  ctx.fillStyle = "#666";
+  const pts = xs.map((x, i) => [x, ys[i]]).filter(([x, y]) => y !== null && Number.isFinite(y));
+  if (!pts.length) { ctx.fillText("no data yet", W / 2 - 30, H / 2); return; }
+  const x0 = Math.min(...pts.map((p) => p[0])), x1 = Math.max(...pts.map((p) => p[0])) || 1;
+  const y0 = yFixed ? yFixed[0] : Math.min(...pts.map((p) => p[1]));
+  const y1 = yFixed ? yFixed[1] : Math.max(...pts.map((p) => p[1]));
+  const sx = (x) => P + ((x - x0) / (x1 - x0 || 1)) * (W - 2 * P);
+  const sy = (y) => H - P + ((y - y0) / (y1 - y0 || 1)) * -(H - 2 * P);
+  ctx.strokeStyle = "#bbb";
+  ctx.beginPath(); ctx.moveTo(P, P / 2); ctx.lineTo(P, H - P); ctx.lineTo(W - P / 2, H - P); ctx.stroke();
+  ctx.fillText(String(+y1.toFixed(2)), 2, sy(y1) + 4);
+  ctx.fillText(String(+y0.toFixed(2)), 2, sy(y0));
+  ctx.fillText(String(x0), P, H - P + 14);
+  ctx.fillText(String(x1), W - P - 20, H - P + 14);
+  ctx.strokeStyle = "#2563eb";
+  ctx.lineWidth = 2;
+  ctx.beginPath();
+  pts.forEach(([x, y], i) => (i ? ctx.lineTo(sx(x), sy(y)) : ctx.moveTo(sx(x), sy(y))));
+  ctx.stroke();
+}
+
+function barChart(canvas, edges, counts, threshold) {
+  const ctx = canvas.getContext("2d");
+  const W = canvas.width, H = canvas.height, P = 30;
+  ctx.clearRect(0, 0, W, H);
+  ctx.font = "11px system-ui, sans-serif";
+  ctx.fillStyle = "#666";
+  if (!counts || !counts.length) { ctx.fillText("no pseudo-label round yet", W / 2 - 60, H / 2); return; }
+  const max = Math.max(...counts, 1), bw = (W - 2 * P) / counts.length;
+  counts.forEach((c, i) => {
+    const h = (c / max) * (H - 2 * P);
+    ctx.fillStyle = edges[i] >= threshold ? "#16a34a" : "#9ca3af";
+    ctx.fillRect(P + i * bw + 1, H - P - h, bw - 2, h);
+  });
+  ctx.fillStyle = "#666";
+  ctx.fillText(String(edges[0]), P, H - P + 14);
+  ctx.fillText(String(edges[edges.length - 1]), W - P - 16, H - P + 14);
+}
+
+async function refresh() {
+  if (selected) {
+    const { status, data } = await api("GET", `/api/runs/${encodeURIComponent(selected)}/metrics?after=${lastMetric}`);
+    if (status === 200 && data.length) {
+      points = points.concat(data);
+      lastMetric = data[data.length - 1].id;
+    }
+    const col = (k) => points.map((p) => p[k]);
+    lineChart($("plot-return-steps"), col("env_step"), col("episode_return"));
+    lineChart($("plot-return-labels"), col("labels_used"), col("episode_return"));
+    lineChart($("plot-success"), col("env_step"), col("success"), [0, 1]);
+    lineChart($("plot-accuracy"), col("labels_used"), col("reward_accuracy"), [0, 1]);
+    const pseudo = await api("GET", `/api/runs/${encodeURIComponent(selected)}/pseudo`);
+    const round = pseudo.status === 200 && pseudo.data.length ? pseudo.data[pseudo.data.length - 1] : null;
+    barChart($("plot-pseudo"), round ? round.histogram.edges : [], round ? round.histogram.counts : [], round ? round.threshold : 1);
+    $("pseudo-caption").textContent = round
+      ? `Round ${round.round}: ${round.n_passed} of ${round.n_candidates} pass confidence ≥ ${round.threshold}`
+      : "Teacher confidence (no round yet)";
+  }
+  const agr = await api("GET", "/api/agreement" + (selected ? `?run=${encodeURIComponent(selected)}` : ""));
+  if (agr.status === 200) showAgreement(agr.data);
+}
+
+const pct = (x) => (x === null ? "—" : `${Math.round(x * 100)} %`);
+
+function showAgreement(a) {
+  $("agreement-summary").textContent = `${a.pairs_with_several_labels} pairs labeled by several people; ` +
+    `pairwise agreement ${pct(a.pairwise_agreement)}, κ ${a.kappa === null ? "—" : a.kappa.toFixed(2)}.`;
+  $("agreement").tBodies[0].replaceChildren(...a.annotators.map((r) => {
+    const tr = document.createElement("tr");
+    tr.append(cell(r.annotator), cell(r.labels), cell(pct(r.peer_agreement)),
+      cell(`${pct(r.oracle_agreement)} (${r.oracle_checked})`));
+    return tr;
+  }));
+}
+
+$("new-run").addEventListener("submit", async (e) => {
+  e.preventDefault();
+  const f = new FormData(e.target);
+  await act("POST", "/api/runs", { env: f.get("env"), method: f.get("method"), teacher: f.get("teacher"), budget: Number(f.get("budget")) });
+});
+
+$("import").addEventListener("submit", async (e) => {
+  e.preventDefault();
+  const file = new FormData(e.target).get("file");
+  const { status, data } = await api("POST", "/import", await file.arrayBuffer(), true);
+  $("data-status").textContent = status === 201
+    ? `Imported ${data.pairs_added} pairs and ${data.labels_added} labels from ${data.lines} lines.`
+    : [data ? data.error : `HTTP ${status}`, ...((data && data.errors) || []).map((x) => `line ${x.line}: ${x.message}`)].join("\n");
+  loadRuns();
+});
+
+$("new-user").addEventListener("submit", async (e) => {
+  e.preventDefault();
+  const f = new FormData(e.target);
+  const { status, data } = await api("POST", "/api/users", { name: f.get("name"), role: f.get("role") });
+  $("data-status").textContent = status === 201 ? `Account ${data.name} (${data.role}) — password: ${data.password}` : data.error;
+});
+
+loadRuns();
+refresh();
+setInterval(() => { loadRuns(); refresh(); }, POLL_MS);

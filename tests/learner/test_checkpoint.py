@@ -1,0 +1,107 @@
+"""Checkpoints and resume; a teacher that answers late (a person) and one that loses track."""
+
+import math
+
+import numpy as np
+
+from learner.checkpoint import latest_checkpoint, list_checkpoints
+from learner.loop import Learner
+from learner.metrics import ListSink
+from learner.teachers import ScriptedTeacher, TeacherConfig
+from tests.learner.test_loop import tiny
+
+
+class LateTeacher:
+    """Answers each query ``delay`` polls after it was posted; keeps every query it was given."""
+
+    def __init__(self, delay: int):
+        self.delay, self.oracle = delay, ScriptedTeacher(TeacherConfig(), seed=0)
+        self.waiting: list[tuple[int, str, float]] = []
+        self.store, self.polls, self.next = {}, 0, 0
+
+    def submit(self, pairs):
+        ids = [f"h{self.next + i}" for i in range(len(pairs))]
+        self.next += len(pairs)
+        for i, (qid, y) in enumerate(zip(ids, self.oracle.label(pairs))):
+            self.waiting.append((self.polls + self.delay, qid, float(y)))
+            self.store[qid] = pairs.take(np.array([i]))
+        return ids
+
+    def poll(self):
+        self.polls += 1
+        due = [(q, y) for t, q, y in self.waiting if t <= self.polls]
+        self.waiting = [w for w in self.waiting if w[0] > self.polls]
+        return due
+
+    def fetch(self, ids):
+        from learner.types import concat_pairs
+        return concat_pairs([self.store[q] for q in ids])
+
+    def state_dict(self):
+        return {"polls": self.polls}
+
+    def load_state_dict(self, state):
+        self.polls = state["polls"]
+
+
+def test_the_agent_keeps_learning_while_labels_are_outstanding():
+    sink = ListSink()
+    learner = Learner(tiny("poll_every=10", "steps=400"), teacher=LateTeacher(delay=5), sink=sink)
+    learner.run()
+    waiting = [r for r in sink.records if r["event"] == "waiting"]
+    fits = [r for r in sink.records if r["event"] == "feedback"]
+    assert waiting[0] == {"event": "waiting", "env_step": 200, "outstanding": 10}
+    # Asked at step 200, polled every 10 steps, answered on the 5th poll: fit at step 240.
+    assert fits[0]["env_step"] == 240 and fits[0]["labels_used"] == 10
+    assert learner.agent.updates > 300  # SAC never paused while waiting
+
+
+def test_checkpoint_resume_keeps_counters_labels_and_buffer(tmp_path):
+    cfg = tiny("steps=600", "checkpoint_every=250")
+    a = Learner(cfg, checkpoint_dir=tmp_path)
+    a.run(520)
+    saved = latest_checkpoint(tmp_path)
+    assert saved is not None and saved.name.endswith("000000000520")
+    assert [p.name[-3:] for p in list_checkpoints(tmp_path)] == ["250", "500", "520"]
+    b = Learner.resume(cfg, tmp_path)
+    assert (b.step_count, b.labels_used, b.labels_asked, b.sessions, b.fits) == \
+        (a.step_count, a.labels_used, a.labels_asked, a.sessions, a.fits)
+    np.testing.assert_array_equal(b.labels, a.labels)
+    np.testing.assert_array_equal(b.labeled.left.obs, a.labeled.left.obs)
+    np.testing.assert_array_equal(b.buffer.rewards[:520], a.buffer.rewards[:520])
+    for k, v in a.agent.actor.state_dict().items():
+        assert np.array_equal(v.numpy(), b.agent.actor.state_dict()[k].numpy())
+    assert b.rng.bit_generator.state == a.rng.bit_generator.state
+    b.run()  # and it carries on to the end
+    assert b.step_count == 600 and b.labels_used == 25
+
+
+def test_a_save_killed_midway_leaves_the_previous_checkpoint(tmp_path):
+    cfg = tiny("steps=300")
+    a = Learner(cfg, checkpoint_dir=tmp_path)
+    a.run(250)
+    good = latest_checkpoint(tmp_path)
+    # What a kill -9 during the next save leaves behind: a half-written temporary folder.
+    broken = tmp_path / ".tmp-ckpt-000000000300-999"
+    broken.mkdir()
+    (broken / "nets.pt").write_bytes(b"\x80partial")
+    assert latest_checkpoint(tmp_path) == good
+    assert Learner.resume(cfg, tmp_path).step_count == 250
+
+
+def test_resume_uses_answers_to_queries_it_never_checkpointed(tmp_path):
+    cfg = tiny("poll_every=10", "steps=400")
+    teacher = LateTeacher(delay=3)
+    a = Learner(cfg, teacher=teacher, checkpoint_dir=tmp_path)
+    a.run(150)  # checkpoint before the first session...
+    while a.step_count < 210:  # ...then the session is posted at 200 and the learner dies unsaved
+        a.step()
+    assert a.outstanding == 10 and a.labels_used == 0
+    b = Learner.resume(cfg, tmp_path, teacher=teacher)
+    assert b.step_count == 150 and not b.pending
+    b.run(400)
+    # The answers to the lost session came in and were fetched; every posted query is counted once.
+    assert teacher.next == b.labels_asked
+    answered = teacher.next - len(teacher.waiting)
+    assert b.labels_used == answered and len(b.labels) == answered and answered >= 20
+    assert math.isfinite(b.last_accuracy)
