@@ -8,6 +8,7 @@ import click
 
 from app.cli_bench import bench_group
 from app.cli_data import COMMANDS as DATA_COMMANDS
+from app.serve import serve_command
 
 
 @click.group()
@@ -17,6 +18,7 @@ def cli() -> None:
 
 
 cli.add_command(bench_group)
+cli.add_command(serve_command)
 for _command in DATA_COMMANDS:
     cli.add_command(_command)
 

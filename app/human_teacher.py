@@ -20,7 +20,9 @@ database, so the learner never sees Flask or SQL and never blocks on a person:
   taken back); y is the mean of the k answers' y, NaN if all k skipped. For an oracle pair, its one
   oracle label. **Oracle labels on human pairs (mixed-mode audits) are never fed to the learner**: the
   run asked people, and the audit exists to measure them, not to replace them; feeding both would also
-  count one query twice. Likewise human labels on an oracle pair are ignored.
+  count one query twice. Likewise human labels on an oracle pair are ignored. A human pair whose
+  clips could not be rendered (``render_status='failed'``) comes back once as a skip (NaN), so the
+  learner, which asks again only when nothing is outstanding, is never stuck on it.
 
 - The cursor (``state_dict``) is the highest label id such that every label with a lower or equal id
   has been looked at; a label that is not settled yet stops the cursor there, so a label committed a
@@ -107,6 +109,7 @@ class SQLTeacher:
         self.rng = np.random.default_rng(seed)
         self.cursor = 0  # every label id <= cursor has been looked at
         self.partial: dict[str, list[str]] = {}  # pair id -> choices seen so far (k > 1)
+        self.given_up: set[str] = set()  # pairs whose render failed, reported as skips
 
     # ----- the learner's side -----
 
@@ -154,7 +157,7 @@ class SQLTeacher:
                 .where(Pair.run_id == self.run_id, Label.id > self.cursor)
                 .order_by(Label.id)
             ).all()
-        out: list[tuple[str, float]] = []
+        out = self._unrenderable()
         for label_id, pair_id, source, choice, created_at, wanted, meta in rows:
             answered_by = (meta or {}).get("teacher", "human")
             if source == "human" and created_at >= settled_before:
@@ -167,6 +170,21 @@ class SQLTeacher:
             if len(got) >= max(1, wanted if answered_by != "oracle" else 1):
                 del self.partial[pair_id]
                 out.append((pair_id, mean_y(got)))
+        return out
+
+    def _unrenderable(self) -> list[tuple[str, float]]:
+        """Human pairs whose clips could not be made: answered as skips (what k answers there are
+        otherwise), so the learner does not wait forever for a pair nobody can be shown."""
+        with Session(self.engine) as s:
+            failed = s.exec(
+                select(Pair.id, Pair.meta).where(Pair.run_id == self.run_id, Pair.render_status == "failed")
+            ).all()
+        out = []
+        for pid, meta in failed:
+            if pid in self.given_up or (meta or {}).get("teacher", "human") == "oracle":
+                continue
+            self.given_up.add(pid)
+            out.append((pid, mean_y(self.partial.pop(pid, []))))
         return out
 
     def fetch(self, query_ids: list[str]) -> PairBatch:
@@ -206,6 +224,7 @@ class SQLTeacher:
         return {
             "cursor": self.cursor,
             "partial": {k: list(v) for k, v in self.partial.items()},
+            "given_up": sorted(self.given_up),
             "rng": self.rng.bit_generator.state,
             "oracle_rng": orng.bit_generator.state if orng is not None else None,
             "oracle_margin": getattr(self.oracle, "margin", None),
@@ -215,6 +234,7 @@ class SQLTeacher:
         """Restore what ``state_dict`` returned."""
         self.cursor = int(d.get("cursor", 0))
         self.partial = {k: list(v) for k, v in d.get("partial", {}).items()}
+        self.given_up = set(d.get("given_up", []))
         if d.get("rng") is not None:
             self.rng.bit_generator.state = d["rng"]
         orng = getattr(self.oracle, "rng", None)

@@ -33,6 +33,7 @@ from app.sql_sink import SQLSink
 
 EXIT_BUSY = 3  # another learner holds the run's lease
 EXIT_FAILED = 1
+APP_KEYS = ("preset", "set", "labels_wanted")  # config_json keys that are not learner config fields
 
 
 def checkpoint_dir(instance: str | Path, run_id: str) -> Path:
@@ -51,7 +52,7 @@ def run_config(run: Run):
     raw = json.loads(run.config_json or "{}")
     cfg = preset(raw.get("preset", "cpu"), run.env)
     sets = [f"env={run.env}", f"method={run.method}"]
-    sets += [f"{k}={v}" for k, v in raw.items() if k not in ("preset", "set")]
+    sets += [f"{k}={v}" for k, v in raw.items() if k not in APP_KEYS]
     sets += list(raw.get("set", []))
     if run.budget:
         sets.append(f"budget={run.budget}")

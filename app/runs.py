@@ -36,6 +36,7 @@ def run_public(run: Run) -> dict:
         "env_steps": run.env_steps,
         "labels_used": run.labels_used,
         "budget": run.budget,
+        "waiting_labels": run.waiting_labels,
         "audit_fraction": run.audit_fraction,
         "error": run.error,
         "updated_at": iso_z(run.updated_at),

@@ -26,7 +26,13 @@ from learner.reward_model import RewardEnsemble
 from learner.sac import SAC
 from learner.semi import train_reward, unlabeled_ratio_for
 from learner.teachers import (
-    QueryTeacher, ScriptedTeacher, Teacher, TeacherConfig, as_query_teacher, make_teacher, segment_margin,
+    QueryTeacher,
+    ScriptedTeacher,
+    Teacher,
+    TeacherConfig,
+    as_query_teacher,
+    make_teacher,
+    segment_margin,
 )
 from learner.types import PairBatch, concat_pairs
 from learner.unsup import StateEntropyReward

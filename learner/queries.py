@@ -44,17 +44,13 @@ def _top_n(score: np.ndarray, n: int) -> np.ndarray:
 
 
 @register("uniform")
-def uniform(
-    candidates: PairBatch, n: int, model: UncertaintyModel | None, rng: np.random.Generator
-) -> np.ndarray:
+def uniform(candidates: PairBatch, n: int, model: UncertaintyModel | None, rng: np.random.Generator) -> np.ndarray:
     """``n`` distinct candidates drawn uniformly at random (B-Pref ``uniform_sampling``)."""
     return rng.choice(len(candidates), size=n, replace=False).astype(np.int64)
 
 
 @register("disagreement")
-def disagreement(
-    candidates: PairBatch, n: int, model: UncertaintyModel | None, rng: np.random.Generator
-) -> np.ndarray:
+def disagreement(candidates: PairBatch, n: int, model: UncertaintyModel | None, rng: np.random.Generator) -> np.ndarray:
     """Top-``n`` candidates by ensemble std of ``P[left ≻ right]`` (B-Pref ``disagreement_sampling``)."""
     if model is None:
         raise ValueError("disagreement sampling needs a reward model")
@@ -62,9 +58,7 @@ def disagreement(
 
 
 @register("entropy")
-def entropy(
-    candidates: PairBatch, n: int, model: UncertaintyModel | None, rng: np.random.Generator
-) -> np.ndarray:
+def entropy(candidates: PairBatch, n: int, model: UncertaintyModel | None, rng: np.random.Generator) -> np.ndarray:
     """Top-``n`` candidates by entropy of the ensemble-mean ``P`` (B-Pref averages member entropies)."""
     if model is None:
         raise ValueError("entropy sampling needs a reward model")

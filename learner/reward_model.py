@@ -315,8 +315,6 @@ class RewardEnsemble:
     def load(cls, path: str, device: str = "cpu") -> RewardEnsemble:
         """Rebuild a model saved by :meth:`save` (``weights_only=True``: no pickled code is run)."""
         state = torch.load(path, map_location=device, weights_only=True)
-        model = cls(
-            state["obs_dim"], state["act_dim"], RewardConfig(**state["config"]), seed=0, device=device
-        )
+        model = cls(state["obs_dim"], state["act_dim"], RewardConfig(**state["config"]), seed=0, device=device)
         model.load_state_dict(state)
         return model

@@ -23,7 +23,7 @@ from learner.reward_model import LabeledStep, RewardEnsemble, bt_loss, pair_tens
 from learner.types import PairBatch
 
 #: Pairs per no-grad chunk when a teacher pseudo-labels the unlabeled set.
-_LABEL_CHUNK = 512
+_LABEL_CHUNK = 256
 #: Confidence histogram edges, max(P, 1-P) in [0.5, 1].
 CONFIDENCE_BINS = np.linspace(0.5, 1.0, 11)
 
@@ -148,9 +148,7 @@ class _Unlabeled:
     """Per-member shuffled minibatches of unlabeled pairs (SURF ``shuffle_dataset``), plus the
     confidences max(P, 1-P) seen during the last epoch, for the metrics."""
 
-    def __init__(
-        self, model: RewardEnsemble, y: np.ndarray, useg: Tensor, cfg: SemiConfig, rng: np.random.Generator
-    ):
+    def __init__(self, model: RewardEnsemble, y: np.ndarray, useg: Tensor, cfg: SemiConfig, rng: np.random.Generator):
         bs = model.cfg.reward_batch_size
         self.useg, self.seg_len, self.rng, self.e = useg, useg.shape[2], rng, model.ensemble_size
         self.b = min(cfg.semi_mu * bs, len(useg))
@@ -332,8 +330,7 @@ def pseudo_label(
     return p, np.maximum(p, 1 - p)
 
 
-def _self_training(model, labeled, y, useg, cfg, rng, teacher_aug: bool, student_amp: bool,
-                   alpha: float) -> dict:  # fmt: skip
+def _self_training(model, labeled, y, useg, cfg, rng, teacher_aug: bool, student_amp: bool, alpha: float) -> dict:
     """Fit a teacher on D_L, then rounds of: pseudo-label D_U, train a student on D_L ∪ D_U^k, hand over."""
     teacher_fit = _fit(model, labeled, y, rng, cfg)
     teacher, rounds, conf = model, [], np.zeros(0)
@@ -365,8 +362,9 @@ def _self_training(model, labeled, y, useg, cfg, rng, teacher_aug: bool, student
 
         before = _checksum(teacher)
         metrics = _fit(student, labeled, y, rng, cfg, extra_loss=extra, step_weights=crop)
-        rounds.append({"pseudo_labels": len(kept), "teacher_checksum": before,
-                       "student_checksum": _checksum(student), **metrics})  # fmt: skip
+        rounds.append(
+            {"pseudo_labels": len(kept), "teacher_checksum": before, "student_checksum": _checksum(student), **metrics}
+        )
         teacher = student  # the student of round k is the teacher of round k+1
     if teacher is not model:
         model.load_state_dict(teacher.state_dict())

@@ -190,8 +190,7 @@ class Immediate:
     def state_dict(self) -> dict:
         rng = getattr(self.teacher, "rng", None)
         margin = getattr(self.teacher, "margin", None)
-        return {"next_id": self._next_id, "margin": margin,
-                "rng": rng.bit_generator.state if rng is not None else None}
+        return {"next_id": self._next_id, "margin": margin, "rng": rng.bit_generator.state if rng is not None else None}
 
     def load_state_dict(self, state: dict) -> None:
         self._next_id = int(state["next_id"])

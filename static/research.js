@@ -41,9 +41,18 @@ function runRow(run) {
   teacher.addEventListener("change", () => act("PUT", `/api/runs/${run.run_id}/teacher`, { teacher: teacher.value }));
   const tdTeacher = document.createElement("td");
   tdTeacher.append(teacher);
-  const status = cell(run.status);
+  const status = cell(run.waiting_labels ? `${run.status} · waiting for ${run.waiting_labels} labels` : run.status);
   status.className = "run-" + run.status;
-  if (run.error) status.title = run.error;
+  if (run.error) {
+    // A learner crash is shown in full, not only as a hover title.
+    const details = document.createElement("details");
+    const summary = document.createElement("summary");
+    summary.textContent = "traceback";
+    const pre = document.createElement("pre");
+    pre.textContent = run.error;
+    details.append(summary, pre);
+    status.append(details);
+  }
   const actions = document.createElement("td");
   actions.append(
     button("Start", () => act("POST", `/api/runs/${run.run_id}/start`)),

@@ -112,7 +112,8 @@ def bench_loop(env: str, methods: list[str], steps: int, budget: int | None, see
         p.unlink(missing_ok=True)
     ctx = mp.get_context("spawn")
     counter = ctx.Value("q", 0)
-    with ctx.Pool(jobs, initializer=_init_worker, initargs=(counter,)) as pool, tqdm(total=steps * len(runs), unit="step", disable=not show_progress) as bar:
+    bar = tqdm(total=steps * len(runs), unit="step", disable=not show_progress, mininterval=2.0)
+    with ctx.Pool(jobs, initializer=_init_worker, initargs=(counter,)) as pool, bar:
         pending = [pool.apply_async(_worker, (c, str(p))) for c, p in zip(configs, parts)]
         while not all(r.ready() for r in pending):
             time.sleep(0.5)

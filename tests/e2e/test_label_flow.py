@@ -30,75 +30,56 @@ CHROMIUM_ARGS = [
 FPS = 30
 
 
-def make_clip(path, n_frames=90, size=128, shift=0, codec="libx264"):
-    """A small moving-square clip: H.264 yuv420p + faststart MP4, or VP9 WebM."""
-    import imageio_ffmpeg
+def walker_segments(n: int, length: int = 50) -> list[dict[str, np.ndarray]]:
+    """Real walker_walk segments (random actions) with the physics states the renderer replays."""
+    from learner.envs import make_env
 
-    extra = ["-movflags", "+faststart", "-preset", "ultrafast"] if codec == "libx264" else ["-b:v", "200k"]
-    w = imageio_ffmpeg.write_frames(
-        str(path),
-        (size, size),
-        fps=FPS,
-        codec=codec,
-        pix_fmt_out="yuv420p",
-        macro_block_size=16,
-        output_params=extra,
-    )
-    w.send(None)
-    for t in range(n_frames):
-        f = np.full((size, size, 3), 40, np.uint8)
-        f[..., 1] = np.linspace(40, 140, size, dtype=np.uint8)[None, :]
-        x = (3 * t + shift) % (size - 24)
-        f[50:74, x : x + 24] = (250, 200, 40)
-        w.send(np.ascontiguousarray(f))
-    w.close()
+    env = make_env("walker_walk", seed=0)
+    rng = np.random.default_rng(0)
+    segs = []
+    obs = env.reset(seed=0)
+    for _ in range(n):
+        o, a, r, st = [], [], [], []
+        for _ in range(length):
+            action = rng.uniform(-1, 1, env.act_dim).astype(np.float32)
+            st.append(env.physics_state())
+            o.append(obs)
+            step = env.step(action)
+            a.append(action)
+            r.append(step.reward)
+            obs = step.obs
+        segs.append({"obs": np.array(o), "actions": np.array(a), "true_rewards": np.array(r, np.float32),
+                     "states": np.array(st)})
+    env.close()
+    return segs
 
 
 @pytest.fixture
 def server(tmp_path):
     from waitress import create_server
 
+    from app.render_worker import run_worker
+
     settings = Settings(instance_path=tmp_path / "instance", secret_key="e2e")
     app = create_app(settings)
     media = app.config["PREFLAB"].media_dir
-    for i, side in enumerate(("left", "right")):
-        make_clip(media / f"{side}.mp4", shift=i * 30)
-        make_clip(media / f"{side}.webm", shift=i * 30, codec="libvpx-vp9")
     engine = db.make_engine(settings.resolved().database_url)
     password = db.transact(engine, create_user, "ann", "annotator")
-    rng = np.random.default_rng(0)
+    segs = walker_segments(8)
     now = datetime.now(timezone.utc)
     with Session(engine) as s:
         s.add(Run(id="e2e", env="walker_walk", method="pebble", status="running", budget=10))
         s.flush()
         for i in range(4):
-            arrays = {
-                f"{sd}_{k}": rng.standard_normal(shape).astype(np.float32)
-                for sd in ("left", "right")
-                for k, shape in (
-                    ("obs", (50, 24)),
-                    ("actions", (50, 6)),
-                    ("true_rewards", (50,)),
-                    ("states", (50, 18)),
-                )
-            }
-            s.add(
-                Pair(
-                    id=f"e2e-{i}",
-                    run_id="e2e",
-                    env="walker_walk",
-                    segment_length=50,
-                    payload=encode_payload(arrays),
-                    render_status="ready",
-                    fps=FPS,
-                    created_at=now + timedelta(seconds=i),
-                    left_clip="left.mp4",
-                    right_clip="right.mp4",
-                    left_clip_webm="left.webm",
-                    right_clip_webm="right.webm",
-                )
-            )
+            arrays = {f"{side}_{k}": v for side, seg in (("left", segs[2 * i]), ("right", segs[2 * i + 1]))
+                      for k, v in seg.items()}
+            s.add(Pair(id=f"e2e-{i}", run_id="e2e", env="walker_walk", segment_length=50,
+                       payload=encode_payload(arrays), render_status="pending", fps=FPS,
+                       created_at=now + timedelta(seconds=i)))
         s.commit()
+    # The real pipeline: the render worker replays the states and writes the clips the page plays.
+    assert run_worker(str(engine.url), media, max_pairs=4) == 4
+    assert len(list(media.glob("*.mp4"))) == 8
     srv = create_server(app, host="127.0.0.1", port=0, threads=4)
     thread = threading.Thread(target=srv.run, daemon=True)
     thread.start()

@@ -29,9 +29,7 @@ def make_pairs(
 ) -> PairBatch:
     """N independent (left, right) pairs of synthetic segments."""
     rng = np.random.default_rng(seed)
-    return PairBatch(
-        make_segments(n, h, obs_dim, act_dim, rng, w), make_segments(n, h, obs_dim, act_dim, rng, w)
-    )
+    return PairBatch(make_segments(n, h, obs_dim, act_dim, rng, w), make_segments(n, h, obs_dim, act_dim, rng, w))
 
 
 def pairs_with_returns(ret_left: np.ndarray, ret_right: np.ndarray, h: int = 5) -> PairBatch:

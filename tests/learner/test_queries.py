@@ -42,9 +42,7 @@ def test_disagreement_picks_highest_std():
 def test_entropy_picks_highest_entropy():
     cands = make_pairs(5)
     model = FixedScores(np.zeros(5), [0.6, 0.69, 0.1, 0.2, 0.65])
-    np.testing.assert_array_equal(
-        select_queries("entropy", cands, 2, model, np.random.default_rng(0)), [1, 4]
-    )
+    np.testing.assert_array_equal(select_queries("entropy", cands, 2, model, np.random.default_rng(0)), [1, 4])
 
 
 def test_disagreement_with_real_ensemble_matches_member_std():

@@ -46,13 +46,9 @@ def test_segment_returns_and_prob_left():
     to = lambda a: torch.as_tensor(a)  # noqa: E731
     r_l = model.segment_returns(to(pairs.left.obs), to(pairs.left.actions))
     r_r = model.segment_returns(to(pairs.right.obs), to(pairs.right.actions))
-    per_step = model.net(torch.cat([to(pairs.left.obs), to(pairs.left.actions)], -1).reshape(-1, 6)).view(
-        3, 5, 6
-    )
+    per_step = model.net(torch.cat([to(pairs.left.obs), to(pairs.left.actions)], -1).reshape(-1, 6)).view(3, 5, 6)
     torch.testing.assert_close(r_l, per_step.sum(-1))
-    p = model.prob_left(
-        to(pairs.left.obs), to(pairs.left.actions), to(pairs.right.obs), to(pairs.right.actions)
-    )
+    p = model.prob_left(to(pairs.left.obs), to(pairs.left.actions), to(pairs.right.obs), to(pairs.right.actions))
     torch.testing.assert_close(p, torch.sigmoid(r_l - r_r))
     np.testing.assert_allclose(model.member_probs(pairs), p.detach().numpy(), rtol=1e-5)
     assert (r_l.abs() <= 6).all()  # tanh output: |R| ≤ H

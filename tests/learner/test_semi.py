@@ -24,9 +24,7 @@ from learner.semi import (
     unlabeled_ratio_for,
 )
 
-RCFG = RewardConfig(
-    reward_hidden_dim=16, reward_hidden_depth=2, reward_batch_size=32, reward_lr=3e-3, reward_epochs=3
-)
+RCFG = RewardConfig(reward_hidden_dim=16, reward_hidden_depth=2, reward_batch_size=32, reward_lr=3e-3, reward_epochs=3)
 SCFG = SemiConfig(semi_crop_window=2, semi_crop_range=2, semi_mu=2, semi_threshold=0.9, semi_epochs=2)
 
 
@@ -126,9 +124,7 @@ def test_amplitude_scaling_range_and_scope():
     ratio = (out[..., :4] / seg[..., :4]).numpy()  # (N, 2, H, 4)
     assert ratio.min() >= 0.995 - 1e-6 and ratio.max() <= 1.005 + 1e-6
     assert ratio.max() - ratio.min() > 0.008  # the range is actually used
-    np.testing.assert_allclose(
-        ratio, ratio[:, :, :1, :1].repeat(6, 2).repeat(4, 3), rtol=1e-5
-    )  # one z per segment
+    np.testing.assert_allclose(ratio, ratio[:, :, :1, :1].repeat(6, 2).repeat(4, 3), rtol=1e-5)  # one z per segment
     torch.testing.assert_close(out[..., 4:], seg[..., 4:])  # actions untouched
 
 
@@ -169,9 +165,7 @@ def test_self_training_keeps_only_confident_pseudo_labels(monkeypatch):
 
     monkeypatch.setattr(semi, "pseudo_label", fake_label)
     monkeypatch.setattr(semi, "bt_loss", spy_bt)
-    m = train_reward(
-        "strapper", model, lab, y, unl, replace(SCFG, semi_threshold=0.99), np.random.default_rng(0)
-    )
+    m = train_reward("strapper", model, lab, y, unl, replace(SCFG, semi_threshold=0.99), np.random.default_rng(0))
     assert m["iterations"][0]["pseudo_labels"] == 3 and m["pseudo_labels"] == 3
     # Unlabeled targets that reach the loss are the soft labels of the kept pairs only.
     soft = {round(float(v), 3) for t in seen for v in t.flatten()} - {0.0, 1.0}
@@ -198,9 +192,7 @@ def test_teacher_to_student_handover(monkeypatch):
             assert calls[k + 1][1] == pytest.approx(rounds[k]["student_checksum"])  # teacher k+1 = student k
             assert rounds[k]["student_checksum"] != pytest.approx(rounds[k]["teacher_checksum"])
             assert (calls[k + 1][0] != calls[k][0]) == reinit
-        assert semi._checksum(model) == pytest.approx(
-            rounds[-1]["student_checksum"]
-        )  # caller gets the last student
+        assert semi._checksum(model) == pytest.approx(rounds[-1]["student_checksum"])  # caller gets the last student
 
 
 def test_noisy_student_teacher_sees_clean_pairs(monkeypatch):

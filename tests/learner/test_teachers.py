@@ -44,9 +44,7 @@ def test_myopic_weights_recent_steps():
     rl, rr = np.zeros((n, h), np.float32), np.zeros((n, h), np.float32)
     rl[:, 0], rr[:, -1] = 1.0, 0.5
     z = np.zeros((n, h, 1), np.float32)
-    pairs = PairBatch(
-        SegmentBatch(z, z, rl, np.zeros(n, np.int64)), SegmentBatch(z, z, rr, np.zeros(n, np.int64))
-    )
+    pairs = PairBatch(SegmentBatch(z, z, rl, np.zeros(n, np.int64)), SegmentBatch(z, z, rr, np.zeros(n, np.int64)))
     assert (make_teacher("oracle", 0).label(pairs) == 1.0).all()
     assert (make_teacher("myopic:gamma=0.9", 0).label(pairs) == 0.0).all()
     # Threshold case: weight of step 0 is exactly γ^(H-1); 0.6 > 0.5 flips back to left.
@@ -84,9 +82,7 @@ def test_threshold_falls_back_to_batch_mean_return():
 
 
 def test_segment_margin_is_bpref_formula():
-    assert segment_margin(np.array([100.0, 300.0]), episode_length=500, segment_length=50) == pytest.approx(
-        20.0
-    )
+    assert segment_margin(np.array([100.0, 300.0]), episode_length=500, segment_length=50) == pytest.approx(20.0)
 
 
 def test_same_seed_same_labels():

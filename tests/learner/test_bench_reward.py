@@ -1,0 +1,192 @@
+"""The reward benchmark: pool (twins, determinism, cache), splits, JSONL input, the CLI end to end."""
+
+import csv
+import gzip
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from app.cli_bench_reward import reward_command
+from learner.bench.pairs_jsonl import PairFileError, read_pairs, write_pairs
+from learner.bench.pool import PoolConfig, build_pool, cache_path, get_pool, load_pool
+from learner.bench.reward import COLUMNS, _pairs, file_split, pool_split, quick_config
+
+ENV = "button-press"  # scripted policy, no SAC run: the fastest pool to build
+QUICK = quick_config()
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("pools")
+
+
+@pytest.fixture(scope="module")
+def pool(cache):
+    built, hit = get_pool(ENV, 0, QUICK.pool, cache)
+    assert not hit
+    return built
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_trap_twins_share_their_prefix_and_differ_in_the_tail(pool):
+    h, k = QUICK.pool.segment_length, QUICK.pool.trap_tail
+    assert len(pool.trap_pairs) == QUICK.pool.trap_twins
+    for o, t in pool.trap_pairs:
+        assert np.array_equal(pool.obs[o, : h - k], pool.obs[t, : h - k])
+        assert np.array_equal(pool.actions[o, : h - k], pool.actions[t, : h - k])
+        assert np.array_equal(pool.rewards[o, : h - k], pool.rewards[t, : h - k])
+        assert not np.array_equal(pool.actions[o, h - k :], pool.actions[t, h - k :])
+        assert np.abs(pool.obs[o, -1] - pool.obs[t, -1]).max() > 1e-3
+        # Button-press: the original presses the button in its tail, the twin misses it ...
+        assert pool.successes[o].any() and not pool.successes[t].any()
+        # ... and (trap_require_agreement) the dense return agrees with success.
+        assert pool.rewards[o].sum() > pool.rewards[t].sum()
+        assert pool.group[o] == pool.group[t]
+    checks = pool.meta["trap_checks"]
+    assert checks["success_differs"] >= len(pool.trap_pairs)
+    assert 0 < checks["return_agrees_with_success"] <= checks["success_differs"]
+
+
+def test_pool_holds_a_spread_of_behaviours(pool):
+    names = list(pool.source_names)
+    assert {"random", "scripted+noise0", "scripted_slow+noise0.5", "trap_twin"} <= set(names)
+    assert set(np.unique(pool.source)) == set(range(len(names)))
+    rets = pool.meta["behaviour_returns"]
+    assert rets["scripted+noise0"] > rets["random"]
+    assert pool.successes[pool.source == names.index("scripted+noise0")].any()
+    assert not pool.successes[pool.source == names.index("random")].any()
+
+
+def test_pool_is_deterministic_and_cached(pool, cache, tmp_path):
+    again = build_pool(ENV, 0, QUICK.pool)
+    for name in ("obs", "actions", "rewards", "successes", "source", "group", "trap_pairs"):
+        assert np.array_equal(getattr(pool, name), getattr(again, name)), name
+    other = build_pool(ENV, 1, replace(QUICK.pool, trap_twins=2))
+    assert not np.array_equal(other.obs[:5], pool.obs[:5])
+    path = cache_path(ENV, 0, QUICK.pool, cache)
+    assert path.exists() and not list(cache.glob(".*.tmp"))
+    mtime = path.stat().st_mtime_ns
+    hit, was_hit = get_pool(ENV, 0, QUICK.pool, cache)
+    assert was_hit and path.stat().st_mtime_ns == mtime
+    assert np.array_equal(hit.obs, pool.obs) and hit.meta["trap_twins"] == pool.meta["trap_twins"]
+    # The config is part of the key: a changed field misses the cache.
+    assert cache_path(ENV, 0, replace(QUICK.pool, trap_tail=7), cache) != path
+    assert load_pool(path).meta["env"] == ENV
+
+
+def test_pool_splits_are_disjoint(pool):
+    s = pool_split(pool, 20, 60, seed=3, cfg=QUICK)
+    idx = s.index
+    assert len(s.labeled) == 20 and len(s.unlabeled) == 60
+    key = lambda ij: {(min(a, b), max(a, b)) for a, b in ij}  # noqa: E731
+    assert not key(idx["labeled"]) & key(idx["unlabeled"])
+    assert len(key(idx["labeled"])) == 20 and len(key(idx["unlabeled"])) == 60
+    train, test = set(idx["train_segments"]), set(idx["test_segments"])
+    assert not train & test
+    assert set(idx["labeled"].ravel()) <= train and set(idx["unlabeled"].ravel()) <= train
+    assert set(idx["test"].ravel()) <= test
+    assert not set(pool.group[list(train)]) & set(pool.group[list(test)])  # episodes stay whole
+    assert s.test_trap.sum() == sum(o in test for o, _ in pool.trap_pairs)
+    # Trap twins appear among the labeled pairs at trap_fraction (rounded).
+    traps = key(pool.trap_pairs)
+    assert len(key(idx["labeled"]) & traps) == round(QUICK.trap_fraction * 20)
+    # The same seed gives the same split; another seed another.
+    assert np.array_equal(pool_split(pool, 20, 60, 3, QUICK).index["labeled"], idx["labeled"])
+    assert not np.array_equal(pool_split(pool, 20, 60, 4, QUICK).index["test"], idx["test"])
+
+
+def test_quick_benchmark_end_to_end(pool, cache, tmp_path):
+    out = tmp_path / "out"
+    res = CliRunner().invoke(reward_command, [
+        "--env", ENV, "--labels", "10,20", "--methods", "pebble,pl,strapper", "--seeds", "0,1",
+        "--out", str(out), "--quick", "--cache", str(cache)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    rows = _rows(out / "results.csv")
+    assert list(rows[0]) == list(COLUMNS)
+    assert len(rows) == 2 * 3 * 2
+    assert {(r["method"], int(r["labels"]), int(r["seed"])) for r in rows} == {
+        (m, n, s) for m in ("pebble", "pl", "strapper") for n in (10, 20) for s in (0, 1)}
+    for r in rows:
+        assert 0.0 <= float(r["accuracy"]) <= 1.0 and 0.0 <= float(r["trap_accuracy"]) <= 1.0
+        assert -1.0 <= float(r["spearman"]) <= 1.0
+        assert int(r["unlabeled"]) == 10 * int(r["labels"])
+        assert int(r["test_traps"]) > 0
+    table = (out / "table.md").read_text()
+    assert "| strapper |" in table and "Accuracy on trap twins" in table and "20 labels" in table
+    assert (out / "accuracy.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_bench_reward_on_a_jsonl_file(pool, tmp_path):
+    rng = np.random.default_rng(0)
+    ij = np.concatenate([rng.integers(0, len(pool), (80, 2)), pool.trap_pairs])
+    pairs = _pairs(pool, ij)
+    trap = np.arange(len(ij)) >= 80
+    path = tmp_path / "pairs.jsonl.gz"
+    write_pairs(path, pairs, trap, env=ENV)
+    back, back_trap, env = read_pairs(path)
+    assert env == ENV and np.array_equal(back_trap, trap)
+    assert np.allclose(back.left.obs, pairs.left.obs) and np.allclose(back.right.true_rewards, pairs.right.true_rewards)
+    s = file_split(back, back_trap, 10, 30, seed=0, cfg=QUICK)
+    sets = [set(s.index[k]) for k in ("labeled", "unlabeled", "test")]
+    assert not (sets[0] & sets[1] or sets[0] & sets[2] or sets[1] & sets[2])
+    out = tmp_path / "out"
+    res = CliRunner().invoke(reward_command, ["--pool", str(path), "--labels", "10", "--methods", "pebble,cr",
+                                              "--seeds", "0", "--out", str(out), "--quick",
+                                              "--teacher", "mistake:eps=0.2"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    rows = _rows(out / "results.csv")
+    assert len(rows) == 2 and all(r["teacher"] == "mistake:eps=0.2" for r in rows)
+    assert all(int(r["test_traps"]) == back_trap[s.index["test"]].sum() > 0 for r in rows)
+
+
+def test_bad_jsonl_line_is_reported_with_its_number(pool, tmp_path):
+    good = tmp_path / "good.jsonl"
+    write_pairs(good, pool_split(pool, 3, 0, 0, QUICK).labeled, env=ENV)
+    lines = good.read_text().splitlines()
+    rec = json.loads(lines[1])
+    del rec["right"]["true_rewards"]
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text("\n".join([lines[0], json.dumps(rec), lines[2]]) + "\n")
+    with pytest.raises(PairFileError, match=r"bad\.jsonl:2: 'right\.true_rewards' is missing"):
+        read_pairs(bad)
+    res = CliRunner().invoke(reward_command, ["--pool", str(bad), "--out", str(tmp_path / "o"), "--quick"])
+    assert res.exit_code != 0 and "bad.jsonl:2:" in res.output
+    rec = json.loads(lines[2])
+    rec["left"]["observations"][0][0] = float("nan")
+    with gzip.open(tmp_path / "nan.jsonl.gz", "wt") as f:
+        f.write(lines[0] + "\n" + lines[1] + "\n" + json.dumps(rec) + "\n")
+    with pytest.raises(PairFileError, match=r"nan\.jsonl\.gz:3: 'left\.observations' holds a non-finite"):
+        read_pairs(tmp_path / "nan.jsonl.gz")
+    (tmp_path / "junk.jsonl").write_text(lines[0] + "\n{not json\n")
+    with pytest.raises(PairFileError, match=r"junk\.jsonl:2: not JSON"):
+        read_pairs(tmp_path / "junk.jsonl")
+
+
+def test_cli_rejects_bad_input(tmp_path):
+    runner = CliRunner()
+    res = runner.invoke(reward_command, ["--env", ENV, "--methods", "pebble,rlhf", "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "unknown method 'rlhf'" in res.output
+    res = runner.invoke(reward_command, ["--out", str(tmp_path)])
+    assert res.exit_code == 2 and "--env" in res.output
+    res = runner.invoke(reward_command, ["--env", ENV, "--teacher", "sloppy", "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "unknown teacher" in res.output
+
+
+@pytest.mark.slow
+def test_walker_twins_branch_from_a_sac_rollout():
+    cfg = PoolConfig(episode_steps=100, episodes_per_behaviour=1, noise_levels=(0.0,), sac_steps=1100,
+                     sac_checkpoints=2, trap_twins=3, trap_min_gap=0.0)  # fmt: skip
+    p = build_pool("walker_walk", 0, cfg)
+    h, k = cfg.segment_length, cfg.trap_tail
+    assert {"sac@1000+noise0", "sac@1100+noise0", "random"} <= set(p.source_names)
+    for o, t in p.trap_pairs:
+        assert np.array_equal(p.obs[o, : h - k], p.obs[t, : h - k])
+        assert not np.array_equal(p.obs[o, h - k + 1 :], p.obs[t, h - k + 1 :])
