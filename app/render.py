@@ -111,6 +111,8 @@ class RenderConfig:
     """Containers to write: "mp4" (H.264, plays in Chromium and Safari) and/or "webm" (VP9)."""
     crf: int = 23
     """x264 constant-rate factor (its default); VP9 gets ``crf + 10``, its scale being coarser."""
+    x264_preset: str = "veryfast"
+    """x264 speed preset; "ultrafast" encodes faster for larger files (see docs/benchmarks.md)."""
     step_counter: bool = True
     """Burn "step/total" into the top-left corner so annotators can name a moment."""
     encoder_threads: int = 1
@@ -127,7 +129,7 @@ def _ffmpeg_args(fmt: str, cfg: RenderConfig) -> list[str]:
     threads = f"-threads {cfg.encoder_threads}"
     if fmt == "mp4":
         # faststart puts the index first, so the browser starts playing before the whole file is in.
-        x264 = f"-c:v libx264 -preset veryfast -crf {cfg.crf} -pix_fmt yuv420p {threads}"
+        x264 = f"-c:v libx264 -preset {cfg.x264_preset} -crf {cfg.crf} -pix_fmt yuv420p {threads}"
         return f"{x264} -movflags +faststart -f mp4".split()
     if fmt == "webm":
         return (

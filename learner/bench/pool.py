@@ -314,6 +314,13 @@ def build_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(), pro
                 np.asarray(trap_pairs, np.int64).reshape(-1, 2), np.asarray(names), meta)  # fmt: skip
 
 
+def default_config(env_name: str) -> PoolConfig:
+    """The pool config used for ``env_name``: Meta-World rolls out more, shorter-lived scripted episodes."""
+    if ENVS[env_name].family == "metaworld":
+        return PoolConfig(episodes_per_behaviour=12, trap_twins=200)
+    return PoolConfig()
+
+
 # ----- the cache -----
 
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from learner.bench.pairs_jsonl import read_pairs
-from learner.bench.pool import Pool, PoolConfig, get_pool
+from learner.bench.pool import Pool, PoolConfig, default_config, get_pool
 from learner.reward_model import RewardConfig, RewardEnsemble
 from learner.semi import METHODS, SemiConfig, pseudo_label, train_reward, unlabeled_ratio_for
 from learner.teachers import ScriptedTeacher, TeacherConfig, make_teacher
@@ -34,35 +34,39 @@ COLUMNS = ("method", "labels", "seed", "accuracy", "trap_accuracy", "spearman", 
            "unlabeled", "pseudo_labels", "train_accuracy", "epochs", "test_pairs", "test_traps",
            "fit_s", "teacher")  # fmt: skip
 DEFAULT_METHODS = ("pebble", "pl", "cr", "fixmatch", "ns", "strapper")
+#: Methods that fit a teacher and then 1 + semi_iterations models in one call (learner.semi._self_training).
+SELF_TRAINING = ("ns", "strapper")
 
 
 @dataclass(frozen=True)
 class BenchConfig:
     """Settings of one reward benchmark; defaults finish one env, all methods, in ≲ 10 min on 2 cores."""
 
-    reward: RewardConfig = field(default_factory=lambda: RewardConfig(reward_hidden_dim=64, reward_hidden_depth=2))
-    """Reward nets: 3 members (paper); 64×2 instead of 256×3 so 72 fits run in minutes on a CPU."""
-    semi: SemiConfig = field(default_factory=SemiConfig)
-    """SSL knobs (SURF / STRAPPER defaults); ``semi_epochs`` is set per budget from ``grad_steps``."""
-    pool: PoolConfig = field(default_factory=PoolConfig)
-    """How the generated pool is built (ignored with a JSONL file)."""
-    grad_steps: int = 150
-    """Minibatch updates per fit, the same at every budget: epochs = ceil(grad_steps / batches per epoch)."""
+    reward: RewardConfig = field(default_factory=lambda: RewardConfig(
+        reward_hidden_dim=32, reward_hidden_depth=2, reward_batch_size=64))
+    """Reward nets: 3 members (paper); 32×2, batch 64 instead of 256×3, 128 so 72 fits take minutes on a CPU."""
+    semi: SemiConfig = field(default_factory=lambda: SemiConfig(semi_mu=2))
+    """SSL knobs (SURF / STRAPPER defaults but μ = 2, not 4, for time); ``semi_epochs`` comes from grad_steps."""
+    pool: PoolConfig | None = None
+    """How the generated pool is built; None: ``pool.default_config(env)`` (ignored with a JSONL file)."""
+    grad_steps: int = 120
+    """Minibatch updates per method and budget (split over teacher + student for ns/strapper):
+    epochs = ceil(grad_steps / fits / batches per epoch). Accuracy still rises with more (see docs)."""
     trap_fraction: float = 0.1
     """Share of trap twins among labeled and unlabeled pairs (capped by the twins available)."""
     test_fraction: float = 0.2
     """Share of episodes (generated pool) or pairs (JSONL) held out for evaluation."""
     eval_pairs: int = 1000
     """Random held-out pairs (generated pool), plus every held-out trap twin."""
-    threads: int = 2
-    """torch threads."""
+    threads: int = 1
+    """torch threads; 1 is faster than 2 on this shared 2-core machine (intra-op threads spin when oversubscribed)."""
 
 
 def quick_config() -> BenchConfig:
     """Tiny networks, few updates and a tiny pool: the whole benchmark in seconds (tests, smoke runs)."""
     return BenchConfig(
         reward=RewardConfig(reward_hidden_dim=16, reward_hidden_depth=1, reward_batch_size=32),
-        pool=PoolConfig(episode_steps=100, episodes_per_behaviour=2, noise_levels=(0.0, 0.5), sac_steps=1100,
+        pool=PoolConfig(episode_steps=150, episodes_per_behaviour=3, noise_levels=(0.0, 0.5), sac_steps=1100,
                         sac_checkpoints=2, env_seeds=2, trap_twins=24, twins_per_episode=4),
         grad_steps=8, eval_pairs=100, threads=1,
     )  # fmt: skip
@@ -120,14 +124,17 @@ def pool_split(pool: Pool, n_labeled: int, n_unlabeled: int, seed: int, cfg: Ben
     test_groups = groups[: max(1, int(round(cfg.test_fraction * len(groups))))]
     in_test = np.isin(pool.group, test_groups)
     train_segs, test_segs = np.flatnonzero(~in_test), np.flatnonzero(in_test)
+    # Random pairs (and the Spearman set) use the rolled-out segments; twins appear in trap pairs only.
+    regular = pool.source != list(pool.source_names).index("trap_twin")
+    train_random, test_random = np.flatnonzero(~in_test & regular), np.flatnonzero(in_test & regular)
     trap_test = in_test[pool.trap_pairs[:, 0]] if len(pool.trap_pairs) else np.zeros(0, bool)
     train_traps = rng.permutation(pool.trap_pairs[~trap_test])
     test_traps = pool.trap_pairs[trap_test]
     taken: set = {(min(i, j), max(i, j)) for i, j in pool.trap_pairs}
-    test_ij = np.concatenate([_random_pairs(rng, test_segs, cfg.eval_pairs, taken), test_traps])
+    test_ij = np.concatenate([_random_pairs(rng, test_random, cfg.eval_pairs, taken), test_traps])
     test_trap = np.arange(len(test_ij)) >= len(test_ij) - len(test_traps)
-    lab, _, rest = _mix(rng, train_segs, train_traps, n_labeled, cfg.trap_fraction, taken)
-    unl, _, _ = _mix(rng, train_segs, rest, n_unlabeled, cfg.trap_fraction, taken)
+    lab, _, rest = _mix(rng, train_random, train_traps, n_labeled, cfg.trap_fraction, taken)
+    unl, _, _ = _mix(rng, train_random, rest, n_unlabeled, cfg.trap_fraction, taken)
     return Split(_pairs(pool, lab), _pairs(pool, unl), _pairs(pool, test_ij), test_trap,
                  _segments(pool, test_segs), {"labeled": lab, "unlabeled": unl, "test": test_ij,
                                               "train_segments": train_segs, "test_segments": test_segs})  # fmt: skip
@@ -180,9 +187,14 @@ def evaluate(model: RewardEnsemble, split: Split, oracle: ScriptedTeacher) -> di
 
 def fit_one(method: str, split: Split, y: np.ndarray, seed: int, cfg: BenchConfig,
             obs_dim: int, act_dim: int) -> tuple[RewardEnsemble, dict]:  # fmt: skip
-    """A fresh ensemble (same init per seed for every method) trained by ``method``."""
+    """A fresh ensemble (same init per seed for every method) trained by ``method``.
+
+    Every method gets ``grad_steps`` minibatch updates in all: self-training (ns, strapper) splits them
+    between the teacher fit and its student fits, so no method wins by training longer.
+    """
     batches = max(1, math.ceil(len(split.labeled) / cfg.reward.reward_batch_size))
-    semi = replace(cfg.semi, semi_epochs=max(1, math.ceil(cfg.grad_steps / batches)))
+    fits = 1 + cfg.semi.semi_iterations if method in SELF_TRAINING else 1
+    semi = replace(cfg.semi, semi_epochs=max(1, math.ceil(cfg.grad_steps / fits / batches)))
     model = RewardEnsemble(obs_dim, act_dim, cfg.reward, seed=seed)
     info = train_reward(method, model, split.labeled, y, split.unlabeled, semi, np.random.default_rng([seed, 11]))
     return model, info
@@ -212,7 +224,7 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
         if env is None:
             raise ValueError("give an env or a pool file")
         with tqdm(desc=f"pool {env}", unit="step", disable=not show_progress) as bar:
-            pool, hit = get_pool(env, 0, cfg.pool, cache_dir, progress=bar.update)
+            pool, hit = get_pool(env, 0, cfg.pool or default_config(env), cache_dir, progress=bar.update)
         source = f"pool {env} ({'cached' if hit else 'built'}, {len(pool)} segments, {len(pool.trap_pairs)} twins)"
         obs_dim, act_dim = pool.obs.shape[-1], pool.actions.shape[-1]
     rows: list[dict] = []
@@ -323,6 +335,7 @@ def plot_accuracy(rows: list[dict], path: Path, title: str = "") -> None:
             (line,) = ax.plot(budgets, mean, marker="o", lw=2, label=m)
             ax.fill_between(budgets, mean - std, mean + std, color=line.get_color(), alpha=0.15)
         ax.set_xscale("log")
+        ax.minorticks_off()
         ax.set_xticks(budgets, [str(n) for n in budgets])
         ax.set_xlabel("labels")
         ax.set_ylabel(label)

@@ -105,3 +105,40 @@ def test_resume_uses_answers_to_queries_it_never_checkpointed(tmp_path):
     answered = teacher.next - len(teacher.waiting)
     assert b.labels_used == answered and len(b.labels) == answered and answered >= 20
     assert math.isfinite(b.last_accuracy)
+
+
+CHILD = """
+import sys
+from learner.loop import Learner
+from tests.learner.test_loop import tiny
+learner = Learner(tiny("steps=400"), checkpoint_dir=sys.argv[1])
+learner.run(250)
+print("saving", flush=True)
+while True:  # save over and over until killed, so the kill lands inside a save sooner or later
+    learner.step()
+    learner.save_checkpoint()
+"""
+
+
+def test_kill_9_during_saves_leaves_a_loadable_checkpoint(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from learner.checkpoint import read_checkpoint
+
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    with subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path)], stdout=subprocess.PIPE, env=env,
+                          text=True) as child:
+        assert child.stdout.readline().strip() == "saving"
+        time.sleep(2.0)
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+    path = latest_checkpoint(tmp_path)
+    assert path is not None
+    nets, arrays, state = read_checkpoint(path)  # every file of it is complete
+    assert state["step_count"] >= 250 and arrays["labels"].shape == (state["labels_used"],)
+    resumed = Learner.resume(tiny("steps=400"), tmp_path)
+    assert resumed.step_count == state["step_count"] and resumed.labels_used == state["labels_used"]
