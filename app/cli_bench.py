@@ -8,6 +8,7 @@ import sys
 import click
 
 from app.bench_render import render_command
+from app.cli_bench_reward import reward_command
 from learner.envs import ENV_NAMES
 
 
@@ -69,3 +70,4 @@ def loop_command(env, method, steps, budget, seeds, out, preset_name, overrides,
 
 
 bench_group.add_command(render_command)
+bench_group.add_command(reward_command)

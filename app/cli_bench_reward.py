@@ -21,6 +21,29 @@ def _int_list(value: str, name: str) -> list[int]:
     return out
 
 
+def _apply_sets(cfg, overrides):
+    """``KEY=VALUE`` onto the bench config, or onto its SemiConfig for ``semi_*``/``unlabeled_ratio``."""
+    import typing
+    from dataclasses import fields, replace
+
+    from learner.config import parse_value
+
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        for target in ("semi", None):
+            obj = cfg.semi if target else cfg
+            if sep and key in {f.name for f in fields(obj)}:
+                try:
+                    new = replace(obj, **{key: parse_value(value, typing.get_type_hints(type(obj))[key])})
+                except (TypeError, ValueError) as exc:
+                    raise click.BadParameter(f"{item}: {exc}", param_hint="--set") from None
+                cfg = replace(cfg, semi=new) if target else new
+                break
+        else:
+            raise click.BadParameter(f"unknown field in {item!r} (expected KEY=VALUE)", param_hint="--set")
+    return cfg
+
+
 @click.command("reward")
 @click.option("--env", "env", type=click.Choice(ENV_NAMES), default=None,
               help="Env whose cached segment pool is used (built on first use). Required without --pool.")
@@ -37,7 +60,10 @@ def _int_list(value: str, name: str) -> list[int]:
               help="Pool cache folder (default ~/.cache/preflab/pools).")
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads (default 2, quick 1).")
 @click.option("--time-costs", is_flag=True, help="Also time reward learning at the paper's sizes (3 × 256×3).")
-def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, cache_dir, threads, time_costs) -> None:
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a BenchConfig or SemiConfig field, e.g. semi_threshold=0.95.")
+def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, cache_dir, threads, time_costs,
+                   overrides) -> None:
     """Train every method at every label budget and seed; write results.csv, table.md, accuracy.png."""
     from dataclasses import replace
 
@@ -61,6 +87,7 @@ def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, 
     cfg = quick_config() if quick else BenchConfig()
     if threads:
         cfg = replace(cfg, threads=threads)
+    cfg = _apply_sets(cfg, overrides)
     try:
         rows = run_benchmark(env, budgets, names, _int_list(seeds, "--seeds"), out, cfg, pool_file=pool_file,
                              teacher=teacher, cache_dir=cache_dir)  # fmt: skip

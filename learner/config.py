@@ -112,7 +112,8 @@ def preset(name: str, env: str) -> RunConfig:
     return RunConfig(loop=loop, sac=sac)
 
 
-def _parse(value: str, typ):
+def parse_value(value: str, typ):
+    """Parse a --set value string as the annotated type ``typ`` (bool, int, float, str, tuples)."""
     origin = typing.get_origin(typ)
     if typ is bool:
         if value.lower() in ("1", "true", "yes", "on"):
@@ -121,7 +122,7 @@ def _parse(value: str, typ):
             return False
         raise ValueError(f"expected a boolean, got {value!r}")
     if origin is tuple:
-        return tuple(_parse(v, t) for v, t in zip(value.split(","), typing.get_args(typ), strict=True))
+        return tuple(parse_value(v, t) for v, t in zip(value.split(","), typing.get_args(typ), strict=True))
     return typ(value)
 
 
@@ -147,7 +148,7 @@ def apply_overrides(cfg: RunConfig, overrides: list[str]) -> RunConfig:
         sec = sections[owners[0]]
         hints = typing.get_type_hints(type(sec))
         try:
-            parsed = _parse(value, hints[name])
+            parsed = parse_value(value, hints[name])
         except (ValueError, TypeError) as exc:
             raise ValueError(f"--set {key}: {exc}") from None
         sections[owners[0]] = replace(sec, **{name: parsed})
