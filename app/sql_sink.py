@@ -83,7 +83,8 @@ class SQLSink:
                 )
             )
             run_values.update(env_steps=step, labels_used=int(rec.get("labels_used", 0) or 0))
-        if event == "feedback" and rec.get("confidence_hist") is not None:
+        # pebble reports an empty histogram: a round with no unlabeled candidates is not a round.
+        if event == "feedback" and rec.get("confidence_hist") is not None and rec.get("pseudo_label_candidates"):
             last = s.exec(
                 select(func.max(PseudoLabelRound.round)).where(PseudoLabelRound.run_id == self.run_id)
             ).scalar_one()

@@ -8,6 +8,7 @@ import pytest
 import torch
 from synthetic import make_pairs, oracle_labels
 
+import learner.augment as augment
 import learner.semi as semi
 from learner.reward_model import RewardConfig, RewardEnsemble, pair_tensor
 from learner.semi import (
@@ -165,6 +166,7 @@ def test_self_training_keeps_only_confident_pseudo_labels(monkeypatch):
 
     monkeypatch.setattr(semi, "pseudo_label", fake_label)
     monkeypatch.setattr(semi, "bt_loss", spy_bt)
+    monkeypatch.setattr(augment, "bt_loss", spy_bt)  # the unlabeled term is computed in learner.augment
     m = train_reward("strapper", model, lab, y, unl, replace(SCFG, semi_threshold=0.99), np.random.default_rng(0))
     assert m["iterations"][0]["pseudo_labels"] == 3 and m["pseudo_labels"] == 3
     # Unlabeled targets that reach the loss are the soft labels of the kept pairs only.

@@ -1,0 +1,88 @@
+"""Augmentations and losses for semi-supervised reward learning (pure functions on tensors).
+
+SURF's temporal crop, STRAPPER's amplitude scaling, confident pseudo-label targets and the peer term
+of Eq. peerloss. ``cfg`` is a ``learner.semi.SemiConfig``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from learner.reward_model import bt_loss
+
+if TYPE_CHECKING:
+    from learner.semi import SemiConfig
+
+def crop_params(
+    shape: tuple[int, ...], seg_len: int, cfg: SemiConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """SURF temporal crop: one length per pair, an independent start per side, all inside [0, S).
+
+    Returns ``starts`` ``shape + (2,)`` and ``lengths`` ``shape``.
+    """
+    core = max(1, seg_len - 2 * cfg.semi_crop_window)
+    lengths = rng.integers(core - cfg.semi_crop_range, core + cfg.semi_crop_range + 1, size=shape)
+    lengths = np.clip(lengths, 1, seg_len)
+    starts = rng.integers(0, seg_len - lengths[..., None] + 1, size=(*shape, 2))  # (..., 2)
+    return starts, lengths
+
+
+def crop_mask(starts: np.ndarray, lengths: np.ndarray, seg_len: int, device: Any = "cpu") -> Tensor:
+    """0/1 step weights ``(..., 2, S)`` that keep ``[start, start + length)`` of each segment."""
+    t = torch.arange(seg_len, device=device)  # (S,)
+    s = torch.as_tensor(starts, device=device)[..., None]  # (..., 2, 1)
+    ln = torch.as_tensor(lengths, device=device)[..., None, None]  # (..., 1, 1)
+    return ((t >= s) & (t < s + ln)).float()  # (..., 2, S)
+
+
+def center_mask(seg_len: int, cfg: SemiConfig, device: Any = "cpu") -> Tensor:
+    """Step weights ``(S,)`` of the uncropped core [w, S-w) that SURF pseudo-labels from."""
+    w = cfg.semi_crop_window if seg_len > 2 * cfg.semi_crop_window else 0
+    m = torch.zeros(seg_len, device=device)
+    m[w : seg_len - w] = 1.0
+    return m
+
+
+def amplitude_scale(seg: Tensor, obs_dim: int, cfg: SemiConfig, rng: np.random.Generator) -> Tensor:
+    """Multiply each segment's states by one z ~ U[amp_low, amp_high]; actions are left alone."""
+    z = rng.uniform(cfg.semi_amp_low, cfg.semi_amp_high, size=seg.shape[:-2])  # (..., 2) one per segment
+    scale = torch.ones(*seg.shape[:-2], 1, seg.shape[-1], device=seg.device)  # (..., 2, 1, D)
+    scale[..., :obs_dim] = torch.as_tensor(z, dtype=seg.dtype, device=seg.device)[..., None, None]
+    return seg * scale
+
+
+def pseudo_targets(p: Tensor, tau: float) -> tuple[Tensor, Tensor]:
+    """Hard pseudo-labels ``1[p > 0.5]`` and the 0/1 mask of confident ones, max(p, 1-p) ≥ τ."""
+    return (p > 0.5).float(), (torch.maximum(p, 1 - p) >= tau).float()
+
+
+def peer_loss(logits: Tensor, y: Tensor, peer_idx: Tensor) -> Tensor:
+    """Peer term E[ℓ(P(σ_n1), ỹ_n2)]: each pair's logit against the label of pair ``peer_idx``.
+
+    ``logits``, ``y``, ``peer_idx`` are ``(E, M)``; per-member means are summed, as in ``fit``.
+    """
+    return bt_loss(logits, torch.gather(y, 1, peer_idx), reduction="none").mean(1).sum()
+
+
+def peer_extra_loss(
+    lab_logits: Tensor,
+    lab_y: Tensor,
+    u_logits: Tensor,
+    u_y: Tensor,
+    peer_idx: Tensor,
+    lam: float,
+    alpha: float,
+) -> Tensor:
+    """What Eq. peerloss adds to fit's labeled loss: ``λ·E_DU ℓ(P, y^k) − α·E ℓ(P(σ_n1), ỹ_n2)``.
+
+    n1 runs over the mixed minibatch D_L ∪ D_U^k, ``(E, B+U)``; ``peer_idx`` ``(E, B+U)`` picks n2.
+    """
+    logits, y = torch.cat([lab_logits, u_logits], 1), torch.cat([lab_y, u_y], 1)  # (E, B+U)
+    extra = logits.new_zeros(())
+    if u_logits.shape[1]:
+        extra = lam * bt_loss(u_logits, u_y, reduction="none").mean(1).sum()
+    return extra - alpha * peer_loss(logits, y, peer_idx) if alpha else extra
