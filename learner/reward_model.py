@@ -94,8 +94,17 @@ class BatchedMLP(nn.Module):
             h = h + b0
         else:
             h = torch.baddbmm(b0, x, w0)  # (E, M, H)
+        no_grad = not torch.is_grad_enabled()
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
-            h = torch.baddbmm(b, F.leaky_relu(h, self.slope), w)  # (E, M, out)
+            a = F.leaky_relu(h, self.slope)
+            if no_grad:
+                # Inference: one addmm per member runs 1.4x faster than a batched baddbmm on CPU at
+                # relabeling sizes (measured: 133 vs 183 ms a 256x256 layer, 3 x 25,600 rows).
+                h = torch.empty(a.shape[0], a.shape[1], w.shape[2], dtype=a.dtype, device=a.device)
+                for e in range(a.shape[0]):
+                    torch.addmm(b[e], a[e], w[e], out=h[e])
+            else:
+                h = torch.baddbmm(b, a, w)  # (E, M, out)
         return torch.tanh(h).squeeze(-1)  # (E, M)
 
     def member(self, e: int) -> nn.Sequential:
