@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import threading
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -12,7 +13,7 @@ import pytest
 from sqlalchemy import func, select
 from sqlmodel import Session
 
-from app import create_app, db
+from app import create_app, db, queries
 from app.auth import create_user
 from app.config import Settings
 from app.models import Label, Pair, Run
@@ -262,3 +263,21 @@ def insert_pairs(
 @pytest.fixture
 def pair_inserter():
     return insert_pairs
+
+
+def claim_all(engine, uids, now) -> dict[int, str | None]:
+    """Every annotator in ``uids`` claims its next pair at once (threads behind a barrier)."""
+    barrier = threading.Barrier(len(uids))
+    got: dict[int, str | None] = {}
+
+    def worker(uid):
+        barrier.wait()
+        pair = db.transact(engine, queries.claim_next, uid, now, 300)
+        got[uid] = pair.id if pair else None
+
+    threads = [threading.Thread(target=worker, args=(u,)) for u in uids]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return got

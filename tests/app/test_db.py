@@ -12,10 +12,10 @@ import threading
 from sqlalchemy import inspect, text
 from sqlmodel import Session
 
-from app import queries
-from app.db import make_engine, transact, write_session
+from app.db import make_engine, write_session
 from app.migrations import current_version, latest_version, migrate
 from app.models import Label, Metric
+from tests.app.conftest import claim_all
 
 
 def test_sqlite_pragmas(engine):
@@ -49,33 +49,16 @@ def test_foreign_keys_enforced(engine):
         s.add(Label(pair_id="nope", choice="left"))
 
 
-def _claim_all(engine, uids, now):
-    barrier = threading.Barrier(len(uids))
-    got: dict[int, str | None] = {}
-
-    def worker(uid):
-        barrier.wait()
-        pair = transact(engine, queries.claim_next, uid, now, 300)
-        got[uid] = pair.id if pair else None
-
-    threads = [threading.Thread(target=worker, args=(u,)) for u in uids]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    return got
-
-
 def test_barrier_claims_get_distinct_pairs(engine, add_pairs, make_user, clock):
     """RELIABILITY 10: N threads behind a barrier → N distinct pairs; with fewer pairs, no pair twice."""
     n = 8
     add_pairs(n + 2)
     uids = [_uid(engine, make_user(f"t{i}").name) for i in range(n)]
-    got = _claim_all(engine, uids, clock.now)
+    got = claim_all(engine, uids, clock.now)
     assert None not in got.values() and len(set(got.values())) == n
     add_pairs(3, run_id="run2")
     uids2 = [_uid(engine, make_user(f"u{i}").name) for i in range(n)]
-    got2 = _claim_all(engine, uids2, clock.now)
+    got2 = claim_all(engine, uids2, clock.now)
     won = [p for p in got2.values() if p is not None]
     assert len(won) == 5 and len(set(won)) == 5  # 2 left over from run1 + 3 new, each handed out once
 

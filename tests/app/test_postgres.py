@@ -10,17 +10,17 @@ import shutil
 import socket
 import subprocess
 import tempfile
-import threading
 import uuid
 from pathlib import Path
 
 import pytest
 from sqlalchemy import text
 
-from app import create_app, queries
+from app import create_app
 from app.auth import create_user
 from app.config import Settings
 from app.db import make_engine, transact
+from tests.app.conftest import claim_all
 
 PG_BIN = Path("/usr/lib/postgresql/15/bin")
 
@@ -130,19 +130,7 @@ def test_barrier_claims_distinct_on_postgres(pg_url, pair_inserter):
         s.add_all(users)
         s.commit()
         uids = [u.id for u in users]
-    barrier = threading.Barrier(n)
-    got: dict[int, str | None] = {}
-
-    def worker(uid):
-        barrier.wait()
-        pair = transact(engine, queries.claim_next, uid, now, 300)
-        got[uid] = pair.id if pair else None
-
-    threads = [threading.Thread(target=worker, args=(u,)) for u in uids]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    got = claim_all(engine, uids, now)
     won = [p for p in got.values() if p]
     assert len(won) == 6 and len(set(won)) == 6
     engine.dispose()
