@@ -118,6 +118,8 @@ def bench_env(env_name: str, out_dir: Path, cfg: RenderConfig, reps: int, worker
         "raw_fps": frames / statistics.median(raw_s),
         "pipeline_fps": frames / statistics.median(pipe_s),
         "pipeline_over_raw": statistics.median(ratios),  # per frame, from adjacent measurements
+        # Other processes move single ratios by +-0.05 here: the spread says how far to trust the median.
+        "pipeline_over_raw_quartiles": [round(q, 3) for q in statistics.quantiles(ratios, n=4)[::2]],
         "seconds_per_pair": statistics.median(pipe_s),
         "seconds_per_pair_all": [round(s, 3) for s in pipe_s],
         "bytes_per_clip": int(statistics.mean(clip_bytes)),
@@ -134,7 +136,7 @@ def bench_render(
     env_names: tuple[str, ...] = BENCH_ENVS,
     out_dir: str | Path = "bench-render",
     config: RenderConfig | None = None,
-    reps: int = 5,
+    reps: int = 15,
     workers: tuple[int, ...] = (1, 2),
 ) -> dict:
     """Measure rendering for each env, write ``out_dir/render.json`` and return what it holds."""
@@ -162,7 +164,7 @@ def bench_render(
 @click.option(
     "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Folder for render.json."
 )
-@click.option("--reps", default=5, show_default=True, help="Interleaved raw/pipeline pairs per env.")
+@click.option("--reps", default=15, show_default=True, help="Interleaved raw/pipeline pairs per env.")
 @click.option("--workers", default="1,2", show_default=True, help="Worker-process counts to compare.")
 def render_command(env_names: tuple[str, ...], out_dir: str, reps: int, workers: str) -> None:
     """Benchmark off-screen rendering and encoding; writes DIR/render.json."""
@@ -170,6 +172,7 @@ def render_command(env_names: tuple[str, ...], out_dir: str, reps: int, workers:
     for name, r in report["envs"].items():
         click.echo(
             f"{name}: raw {r['raw_fps']:.0f} f/s, pipeline {r['pipeline_fps']:.0f} f/s "
-            f"(x{r['pipeline_over_raw']:.2f}), {r['seconds_per_pair']:.2f} s/pair, "
+            f"(x{r['pipeline_over_raw']:.2f}, quartiles {r['pipeline_over_raw_quartiles']}), "
+            f"{r['seconds_per_pair']:.2f} s/pair, "
             f"{r['bytes_per_clip'] / 1000:.0f} kB/clip, 2 workers x{r['scaling_2_over_1'] or 0:.2f}"
         )

@@ -25,7 +25,7 @@ import numpy as np
 
 GL_BACKENDS = ("egl", "osmesa")
 GL_PACKAGES = "libegl1 libgl1-mesa-dri (EGL) or libosmesa6 libgl1-mesa-dri (OSMesa)"
-CLIP_VERSION = 1  # bump when the look of a clip changes, so content-addressed names change too
+CLIP_VERSION = 2  # bump when the look of a clip changes, so content-addressed names change too
 
 # A 1x1 render of an empty model: cheap, but loads the GL platform the way the worker will.
 _GL_PROBE = (
@@ -113,12 +113,28 @@ class RenderConfig:
     """x264 constant-rate factor (its default); VP9 gets ``crf + 10``, its scale being coarser."""
     x264_preset: str = "veryfast"
     """x264 speed preset; "ultrafast" encodes faster for larger files (see docs/benchmarks.md)."""
+    bframes: int = 0
+    """x264 B-frames (veryfast asks 3): here they cost ~25 % more encode time for ~7 % smaller clips."""
     step_counter: bool = True
     """Burn "step/total" into the top-left corner so annotators can name a moment."""
     encoder_threads: int = 1
     """Threads per ffmpeg; one, so that rendering and encoding each keep a core when two run at once."""
+    encoder_nice: int = 10
+    """Niceness added to ffmpeg: the renderer keeps the cores and x264 fills its single-threaded gaps."""
     scenes: Mapping[str, SceneFlags] = field(default_factory=default_scenes)
     """Scene flags per env name; unknown envs get ``SceneFlags()``."""
+
+    def __post_init__(self):
+        # YUV 4:2:0 halves both sides: odd sizes have no chroma layout.
+        if self.width < 16 or self.height < 16 or self.width % 2 or self.height % 2:
+            raise ValueError(f"clip size must be even and at least 16x16, not {self.width}x{self.height}")
+        unknown = set(self.formats) - {"mp4", "webm"}
+        if unknown or not self.formats:
+            raise ValueError(f"clip formats must be among mp4, webm, not {list(self.formats)}")
+        if self.bframes < 0:
+            raise ValueError(f"bframes must be >= 0, not {self.bframes}")
+        if not 0 <= self.encoder_nice <= 19:
+            raise ValueError(f"encoder_nice must be in 0..19, not {self.encoder_nice}")
 
     def scene(self, env_name: str) -> SceneFlags:
         """The flags for ``env_name``."""
@@ -129,7 +145,7 @@ def _ffmpeg_args(fmt: str, cfg: RenderConfig) -> list[str]:
     threads = f"-threads {cfg.encoder_threads}"
     if fmt == "mp4":
         # faststart puts the index first, so the browser starts playing before the whole file is in.
-        x264 = f"-c:v libx264 -preset {cfg.x264_preset} -crf {cfg.crf} -pix_fmt yuv420p {threads}"
+        x264 = f"-c:v libx264 -preset {cfg.x264_preset} -bf {cfg.bframes} -crf {cfg.crf} -pix_fmt yuv420p {threads}"
         return f"{x264} -movflags +faststart -f mp4".split()
     if fmt == "webm":
         return (
@@ -140,7 +156,12 @@ def _ffmpeg_args(fmt: str, cfg: RenderConfig) -> list[str]:
 
 
 class _Encoder:
-    """One ffmpeg process fed raw RGB frames from a thread, so rendering never waits on the pipe."""
+    """One ffmpeg process fed raw frames from a thread, so rendering never waits on the pipe.
+
+    The thread starts ffmpeg itself (exec takes ~10 ms here, overlapped with the first frames rendering)
+    and converts RGB to YUV 4:2:0 with OpenCV (0.1 ms a frame): ffmpeg's own conversion costs ~0.4 ms
+    a frame here, and half the bytes cross the pipe.
+    """
 
     def __init__(self, paths: Mapping[str, Path], cfg: RenderConfig):
         import imageio_ffmpeg
@@ -148,22 +169,33 @@ class _Encoder:
         self.paths = dict(paths)
         self.temps = {f: p.with_name(f".{p.name}.{uuid.uuid4().hex[:8]}.tmp") for f, p in self.paths.items()}
         size, fps = f"{cfg.width}x{cfg.height}", cfg.fps
-        cmd = [
+        self.cmd = [
             imageio_ffmpeg.get_ffmpeg_exe(),
-            *f"-hide_banner -loglevel error -y -f rawvideo -pix_fmt rgb24 -s {size} -r {fps} -i -".split(),
+            *f"-hide_banner -loglevel error -y -f rawvideo -pix_fmt yuv420p -s {size} -r {fps} -i -".split(),
         ]
         for fmt, tmp in self.temps.items():
-            cmd += [*_ffmpeg_args(fmt, cfg), str(tmp)]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+            self.cmd += [*_ffmpeg_args(fmt, cfg), str(tmp)]
+        self.nice = cfg.encoder_nice
+        self.proc: subprocess.Popen | None = None
+        self.spawn_error: OSError | None = None
+        self.cancelled = False
         self.frames: queue.Queue[np.ndarray | None] = queue.Queue()
         self.pump = threading.Thread(target=self._pump, daemon=True)
         self.pump.start()
 
     def _pump(self) -> None:
+        try:
+            self.proc = subprocess.Popen(self.cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+        except OSError as exc:
+            self.spawn_error = exc
+            return
+        if self.nice:
+            # Before the first frame is written, so x264's threads (made on the first frame) inherit it.
+            os.setpriority(os.PRIO_PROCESS, self.proc.pid, self.nice)
         assert self.proc.stdin is not None
         try:
-            while (frame := self.frames.get()) is not None:
-                self.proc.stdin.write(memoryview(frame))
+            while (frame := self.frames.get()) is not None and not self.cancelled:
+                self.proc.stdin.write(memoryview(cv2.cvtColor(frame, cv2.COLOR_RGB2YUV_I420)))
         except BrokenPipeError:
             pass  # ffmpeg died; finish() reports its stderr
         finally:
@@ -178,7 +210,9 @@ class _Encoder:
     def finish(self) -> dict[str, str]:
         """Wait for ffmpeg, then move each finished file into place (fsync first: names are trusted)."""
         self.pump.join()
-        assert self.proc.stderr is not None
+        if self.spawn_error is not None:
+            raise RuntimeError(f"cannot start ffmpeg ({self.cmd[0]}): {self.spawn_error}")
+        assert self.proc is not None and self.proc.stderr is not None
         with self.proc.stderr:
             err = self.proc.stderr.read().decode(errors="replace")
         if self.proc.wait() != 0:
@@ -191,11 +225,15 @@ class _Encoder:
         return {fmt: p.name for fmt, p in self.paths.items()}
 
     def discard(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        if self.proc.stderr is not None:
-            self.proc.stderr.close()
+        """Stop feeding, kill ffmpeg and delete its temp files (after ``end()``)."""
+        self.cancelled = True
+        self.pump.join()
+        if self.proc is not None:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            if self.proc.stderr is not None:
+                self.proc.stderr.close()
         for tmp in self.temps.values():
             tmp.unlink(missing_ok=True)
 

@@ -41,7 +41,9 @@ from app.models import Run
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+def _die_with_parent(nice: int = 0) -> None:  # pragma: no cover - runs in the child between fork and exec
+    if nice:
+        os.nice(nice)  # here, not after Popen: the threads the child makes later inherit it
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
@@ -50,7 +52,7 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
     os.setpgid(0, 0)  # own process group: a Ctrl-C in the terminal reaches only serve, which stops us
 
 
-def spawn(args: list[str], log: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+def spawn(args: list[str], log: Path, env: dict[str, str] | None = None, nice: int = 0) -> subprocess.Popen:
     """Start ``python -m ...args`` writing stdout+stderr to ``log``, tied to this process's life."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "ab") as out:
@@ -61,7 +63,7 @@ def spawn(args: list[str], log: Path, env: dict[str, str] | None = None) -> subp
             stdin=subprocess.DEVNULL,
             cwd=str(ROOT),
             env={**os.environ, **(env or {})},
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            preexec_fn=(lambda: _die_with_parent(nice)) if sys.platform.startswith("linux") else None,
         )
 
 
@@ -86,6 +88,8 @@ class Supervisor:
     poll_s: float = 1.0
     grace_s: float = 60.0
     max_restarts: int = 5
+    learner_nice: int = 10
+    """Niceness of learners: training is batch work, while pages and render workers keep people waiting."""
     log: callable = print  # type: ignore[valid-type]
     learners: dict[str, Child] = field(default_factory=dict)
     workers: list[Child] = field(default_factory=list)
@@ -174,6 +178,7 @@ class Supervisor:
                 str(self.undo_seconds),
             ],
             self.learner_log(run_id),
+            nice=self.learner_nice,
         )
         self.learners[run_id] = Child(proc)
         self.log(f"run {run_id}: learner started (pid {proc.pid}, log {self.learner_log(run_id)})")

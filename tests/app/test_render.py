@@ -3,6 +3,7 @@ and Meta-World comes out the right way up."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -93,13 +94,21 @@ def test_pair_clips_decode_to_moving_frames(renderer, tmp_path):
 
 @pytest.mark.slow
 def test_failed_encode_leaves_no_file(tmp_path):
-    bad = ClipRenderer(RenderConfig(width=321, height=240))  # libx264 refuses odd widths in yuv420p
+    bad = ClipRenderer(RenderConfig(x264_preset="no-such-preset"))  # ffmpeg starts, then libx264 refuses
     try:
         with pytest.raises(RuntimeError, match="ffmpeg failed"):
             bad.render_clips("walker_walk", [segment("walker_walk", 3, 5)], tmp_path)
     finally:
         bad.close()
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"width": 321}, {"height": 8}, {"formats": ("avi",)}, {"formats": ()}, {"bframes": -1}]
+)
+def test_render_config_refuses_what_cannot_encode(kwargs):
+    with pytest.raises(ValueError, match="clip|bframes"):
+        RenderConfig(**kwargs)
 
 
 @pytest.mark.slow
@@ -175,3 +184,17 @@ def test_sweep_temps_removes_only_old_temp_files(tmp_path):
     os.utime(clip, (1, 1))
     assert sweep_temps(tmp_path, older_than_s=600) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([new_tmp.name, clip.name])
+
+
+@pytest.mark.slow
+def test_bench_render_reports_rates_sizes_and_scaling(tmp_path):
+    from app.bench_render import bench_render
+
+    report = bench_render(("cartpole_swingup",), tmp_path, reps=3, workers=(1,))
+    r = report["envs"]["cartpole_swingup"]
+    assert json.loads((tmp_path / "render.json").read_text()) == json.loads(json.dumps(report))
+    assert r["raw_fps"] > 5 and r["pipeline_fps"] > 5
+    # The pipeline does the raw render and more: far below 1x would mean it skipped frames.
+    assert 0.8 < r["pipeline_over_raw"] < 5 and len(r["pipeline_over_raw_quartiles"]) == 2
+    assert len(r["seconds_per_pair_all"]) == 3 and 2_000 < r["bytes_per_clip"] < 500_000
+    assert r["scaling"][0]["workers"] == 1 and r["scaling"][0]["pairs"] == 4

@@ -161,6 +161,9 @@ def test_supervisor_restarts_a_killed_learner_from_its_checkpoint_and_stops_clea
         wait_for(lambda: ckpts.is_dir() and len(list(ckpts.glob("ckpt-*"))) >= 2, 180)
         pids = sup.pids()
         assert set(pids) == {"r1", "render-0"}
+        ours = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, pids["r1"]) == min(19, ours + sup.learner_nice)
+        assert os.getpriority(os.PRIO_PROCESS, pids["render-0"]) == ours  # people wait on renders
         os.kill(pids["r1"], signal.SIGKILL)
         second = wait_for(
             lambda: (x := lease_of(engine, "r1")) and x.pid != first.pid and x.resumed_step is not None and x,
