@@ -3,7 +3,8 @@
 For each env, in one run and interleaved (other processes may share the CPU): raw ``Env.render`` frames/s
 (mujoco.Renderer with the same size and scene flags, no encoding), the pipeline's frames/s (replay + render +
 step counter + encode + atomic write), seconds per pair, bytes per clip, and pairs/s with 1 vs 2 worker
-processes. Results go to ``DIR/render.json``.
+processes; then, with the app's own render workers and queue, the waits of an annotator labeling a pair
+every 2 s (``app.bench_prefetch``). Results go to ``DIR/render.json``.
 """
 
 from __future__ import annotations
@@ -20,11 +21,11 @@ from pathlib import Path
 import click
 import numpy as np
 
+from app.bench_prefetch import annotate_session
 from app.render import ClipRenderer, RenderConfig, select_gl_backend
 
 BENCH_ENVS = ("walker_walk", "quadruped_walk", "button-press")
 SEGMENT = 50  # steps per segment, the contract's segment_length
-LABEL_PERIOD_S = 2.0  # an annotator answering a pair every 2 s
 
 
 def make_segments(env_name: str, n: int, seed: int = 0) -> list[np.ndarray]:
@@ -85,10 +86,13 @@ def _seconds(fn, *args) -> float:
     return time.perf_counter() - t
 
 
-def bench_env(env_name: str, out_dir: Path, cfg: RenderConfig, reps: int, workers: tuple[int, ...]) -> dict:
+def bench_env(
+    env_name: str, out_dir: Path, cfg: RenderConfig, reps: int, workers: tuple[int, ...], annotate: int = 0
+) -> dict:
     """All measurements for one env (see the module docstring)."""
     n_scaling = 2 * max(workers) * 2  # two pairs per worker at the widest setting
-    segs = make_segments(env_name, 2 * (reps + n_scaling))
+    n_annotate = annotate + max(workers) if annotate else 0  # plus one warm-up pair per worker
+    segs = make_segments(env_name, 2 * (reps + n_scaling + n_annotate))
     pairs = [(segs[2 * i], segs[2 * i + 1]) for i in range(len(segs) // 2)]
     media = out_dir / "media" / env_name
     shutil.rmtree(media, ignore_errors=True)  # cached clips would make the pipeline look free
@@ -109,8 +113,16 @@ def bench_env(env_name: str, out_dir: Path, cfg: RenderConfig, reps: int, worker
             ratios.append(pipe_s[-1] / raw_s[-1])
     frames = 2 * SEGMENT
     clip_bytes = [p.stat().st_size for p in media.iterdir() if p.suffix == ".mp4"]
-    scaling = [measure_scaling(env_name, n, pairs[reps:], media / f"workers{n}", cfg) for n in workers]
-    best = max(s["pairs_per_s"] for s in scaling)
+    scaling = [
+        measure_scaling(env_name, n, pairs[reps : reps + n_scaling], media / f"workers{n}", cfg) for n in workers
+    ]
+    # The default RenderConfig: annotate_session's workers are the app's own render_worker processes.
+    rest = segs[2 * (reps + n_scaling) :]
+    sessions = (
+        [annotate_session(env_name, rest[: 2 * (annotate + n)], out_dir / "annotate" / env_name, n) for n in workers]
+        if annotate
+        else []
+    )
     return {
         "env": env_name,
         "size": [cfg.width, cfg.height],
@@ -127,8 +139,7 @@ def bench_env(env_name: str, out_dir: Path, cfg: RenderConfig, reps: int, worker
         "scaling_2_over_1": scaling[-1]["pairs_per_s"] / scaling[0]["pairs_per_s"]
         if len(scaling) > 1
         else None,
-        # Prefetch keeps K pairs ahead; the queue never drains while workers out-render the annotator.
-        "annotator_every_2s_never_waits": best >= 1 / LABEL_PERIOD_S,
+        "annotator_every_2s": sessions,
     }
 
 
@@ -138,6 +149,7 @@ def bench_render(
     config: RenderConfig | None = None,
     reps: int = 15,
     workers: tuple[int, ...] = (1, 2),
+    annotate: int = 0,
 ) -> dict:
     """Measure rendering for each env, write ``out_dir/render.json`` and return what it holds."""
     backend = select_gl_backend()
@@ -148,7 +160,7 @@ def bench_render(
     report = {
         "machine": {"cpus": os.cpu_count(), "load_before": os.getloadavg(), "mujoco_gl": backend},
         "config": {k: v for k, v in asdict(cfg).items() if k != "scenes"},
-        "envs": {name: bench_env(name, out, cfg, reps, workers) for name in env_names},
+        "envs": {name: bench_env(name, out, cfg, reps, workers, annotate) for name in env_names},
     }
     report["machine"]["load_after"] = os.getloadavg()
     tmp = out / "render.json.tmp"
@@ -166,9 +178,13 @@ def bench_render(
 )
 @click.option("--reps", default=15, show_default=True, help="Interleaved raw/pipeline pairs per env.")
 @click.option("--workers", default="1,2", show_default=True, help="Worker-process counts to compare.")
-def render_command(env_names: tuple[str, ...], out_dir: str, reps: int, workers: str) -> None:
+@click.option(
+    "--annotate", default=15, show_default=True, help="Pairs a scripted annotator labels every 2 s (0: skip)."
+)
+def render_command(env_names: tuple[str, ...], out_dir: str, reps: int, workers: str, annotate: int) -> None:
     """Benchmark off-screen rendering and encoding; writes DIR/render.json."""
-    report = bench_render(env_names, out_dir, reps=reps, workers=tuple(int(w) for w in workers.split(",")))
+    counts = tuple(int(w) for w in workers.split(","))
+    report = bench_render(env_names, out_dir, reps=reps, workers=counts, annotate=annotate)
     for name, r in report["envs"].items():
         click.echo(
             f"{name}: raw {r['raw_fps']:.0f} f/s, pipeline {r['pipeline_fps']:.0f} f/s "
@@ -176,3 +192,9 @@ def render_command(env_names: tuple[str, ...], out_dir: str, reps: int, workers:
             f"{r['seconds_per_pair']:.2f} s/pair, "
             f"{r['bytes_per_clip'] / 1000:.0f} kB/clip, 2 workers x{r['scaling_2_over_1'] or 0:.2f}"
         )
+        for a in r["annotator_every_2s"]:
+            click.echo(
+                f"  annotator every {a['interval_s']:g} s, {a['workers']} worker(s): first pair after "
+                f"{a['first_pair_wait_s']:.2f} s, then max wait {a['later_wait_max_s']:.2f} s over "
+                f"{a['pairs'] - 1} pairs ({a['later_waits_over_0.1s']} over 0.1 s)"
+            )

@@ -115,6 +115,9 @@ class RenderConfig:
     """x264 speed preset; "ultrafast" encodes faster for larger files (see docs/benchmarks.md)."""
     bframes: int = 0
     """x264 B-frames (veryfast asks 3): here they cost ~25 % more encode time for ~7 % smaller clips."""
+    x264_params: str = "me=dia:subme=1:rc-lookahead=5"
+    """Extra x264 options over the preset: cheaper motion search and a short lookahead (less tail after
+    the last frame) take walker's pipeline from ~1.17x to ~1.11x its raw renderer, for ~13 % larger clips."""
     step_counter: bool = True
     """Burn "step/total" into the top-left corner so annotators can name a moment."""
     encoder_threads: int = 1
@@ -131,6 +134,8 @@ class RenderConfig:
         unknown = set(self.formats) - {"mp4", "webm"}
         if unknown or not self.formats:
             raise ValueError(f"clip formats must be among mp4, webm, not {list(self.formats)}")
+        if any(c.isspace() for c in self.x264_params):
+            raise ValueError(f"x264_params is key=value:key=value without spaces, not {self.x264_params!r}")
         if self.bframes < 0:
             raise ValueError(f"bframes must be >= 0, not {self.bframes}")
         if not 0 <= self.encoder_nice <= 19:
@@ -146,6 +151,8 @@ def _ffmpeg_args(fmt: str, cfg: RenderConfig) -> list[str]:
     if fmt == "mp4":
         # faststart puts the index first, so the browser starts playing before the whole file is in.
         x264 = f"-c:v libx264 -preset {cfg.x264_preset} -bf {cfg.bframes} -crf {cfg.crf} -pix_fmt yuv420p {threads}"
+        if cfg.x264_params:
+            x264 += f" -x264-params {cfg.x264_params}"
         return f"{x264} -movflags +faststart -f mp4".split()
     if fmt == "webm":
         return (
