@@ -88,7 +88,12 @@ def build_config(env: str, method: str, overrides: tuple[str, ...]):
 @click.option("--port", default=5000, show_default=True, type=int, help="0 picks a free port.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Learner config field.")
 @click.option("--threads", default=8, show_default=True, help="Web server threads.")
-@click.option("--render-workers", default=1, show_default=True, help="Render worker processes.")
+@click.option(
+    "--render-workers",
+    default=min(2, os.cpu_count() or 1),
+    show_default="2 (1 on one core)",
+    help="Render worker processes; one renders a Meta-World pair in ~2.1 s here, just slower than 2 s a label.",
+)
 @click.option("--undo-seconds", default=20, show_default=True, help="Undo window; labels are used after it.")
 def serve_command(
     env, method, teacher, db_url, media_dir, host, port, overrides, threads, render_workers, undo_seconds
