@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from synthetic import make_pairs, oracle_labels
 
 from learner.reward_model import RewardConfig, RewardEnsemble, bt_loss, pair_tensor
@@ -39,6 +40,42 @@ def test_batched_forward_equals_members():
         torch.testing.assert_close(shared[e], ref)
         torch.testing.assert_close(per_member_in[e], ref)
     assert shared.shape == (3, 7)
+
+
+def test_no_grad_forward_equals_grad_forward_across_blocks(monkeypatch):
+    import learner.reward_model as rm
+
+    monkeypatch.setattr(rm, "_INFER_ROWS", 4)  # blocks of 4 rows: 11 rows end in a partial block
+    model = tiny()
+    for x in (torch.randn(11, 6), torch.randn(3, 11, 6)):
+        with_grad = model.net(x)
+        with torch.no_grad():
+            without = model.net(x)
+        assert with_grad.requires_grad and not without.requires_grad
+        torch.testing.assert_close(without, with_grad.detach())
+
+
+def test_ensemble_linear_gradients():
+    from learner.nets import ensemble_linear
+
+    x = torch.randn(3, 5, 4, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(3, 4, 2, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(3, 1, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(ensemble_linear, (x, w, b))
+    torch.testing.assert_close(ensemble_linear(x, w, b), torch.baddbmm(b, x, w))
+    # With the activation fused in: x is overwritten by leaky_relu(x), gradients flow to the pre-activation.
+    leaky = lambda x, w, b: ensemble_linear(x.clone(), w, b, 0.1)  # noqa: E731
+    assert torch.autograd.gradcheck(leaky, (x, w, b))
+    h = x.detach().clone()
+    torch.testing.assert_close(ensemble_linear(h, w, b, 0.1), torch.baddbmm(b, F.leaky_relu(x, 0.1), w))
+    torch.testing.assert_close(h, F.leaky_relu(x.detach(), 0.1))
+    # Gradients only where asked: a frozen input gets none, and the others still match baddbmm's.
+    xf = x.detach()
+    ensemble_linear(xf, w, b).square().sum().backward()
+    gw = w.grad.clone()
+    w.grad = None
+    torch.baddbmm(b, xf, w).square().sum().backward()
+    torch.testing.assert_close(gw, w.grad)
 
 
 def test_segment_returns_and_prob_left():
