@@ -8,7 +8,7 @@ import click
 
 from learner.envs import ENV_NAMES
 
-_DEFAULT_METHODS = "pebble,pl,cr,fixmatch,ns,strapper"
+_DEFAULT_METHODS = "pebble,pl,surf,cr,fixmatch,ns,strapper"
 
 
 def _int_list(value: str, name: str) -> list[int]:

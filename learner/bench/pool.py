@@ -8,8 +8,9 @@ The pool holds length-H segments from a *spread* of behaviours and *similarity-t
 - Meta-World (button-press): the scripted policy (``metaworld.policies``), at full and reduced speed,
   with action noise at several levels, plus uniform-random actions, over several goal seeds.
 - Trap twins: a segment of a good rollout and a copy that shares its first H-k steps exactly and
-  branches for the last k steps (walker: flailing actions that make it fall; button-press: the arm
-  pulls back or sideways just before the press, so the button is missed). The branch replays the
+  branches for the last k steps (walker: flailing actions that make it fall; button-press: the same
+  approach, but the hand hesitates or drifts a few millimetres a step sideways just before the
+  press, so it stops short of the button or slides off its edge). The branch replays the
   episode's recorded actions from ``reset(seed)`` (MuJoCo is deterministic), so only the public
   ``Env`` API is used; the shared prefix is copied, hence identical to the bit.
 
@@ -33,8 +34,17 @@ import numpy as np
 
 from learner.envs import ENVS, Env, make_env
 
-#: Bump when the pool construction changes; part of the cache key.
-BUILDER_VERSION = 1
+#: Bump when the pool construction changes; part of the cache key. One per env family, so that a change
+#: to one family's pools leaves the other's caches (walker's takes ~45 min to build here) valid.
+BUILDER_VERSIONS = {
+    "dmc": 1,
+    "metaworld": 3,  # 2-3: subtle near misses (slow down / slide off the button) instead of pulling away
+}
+
+
+def builder_version(env_name: str) -> int:
+    """The builder version of ``env_name``'s family."""
+    return BUILDER_VERSIONS[ENVS[env_name].family]
 DEFAULT_CACHE = Path(os.environ.get("PREFLAB_CACHE", Path.home() / ".cache" / "preflab")) / "pools"
 
 Policy = Callable[[np.ndarray], np.ndarray]
@@ -183,16 +193,26 @@ def _dmc_tail(rng: np.random.Generator, act_dim: int) -> Policy:
 
 
 def _metaworld_tail(rng: np.random.Generator, base: Policy) -> Policy:
-    # Miss: keep the policy's grip but move the hand back (−y) and up or sideways instead of pushing.
-    direction = [np.array([0.0, -1.0, 0.0]), np.array([0.0, -0.5, 1.0]),
-                 np.array([1.0, -0.5, 0.0]), np.array([-1.0, -0.5, 0.0])][rng.integers(4)]  # fmt: skip
+    # Near miss, the same approach to the end: the hand either slows down (moves at 40-85 % of the
+    # policy's speed, so the press would come a few steps after the segment ends) or drifts sideways
+    # across the button face (0.15-0.4 of an action unit a step, so it slides off the button's edge).
+    if rng.random() < 0.5:
+        scale = rng.uniform(0.4, 0.85)
 
-    def act(o: np.ndarray) -> np.ndarray:
+        def act(o: np.ndarray) -> np.ndarray:
+            a = np.asarray(base(o), np.float64).copy()
+            a[:3] *= scale
+            return a
+
+        return act
+    drift = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.15, 0.4))
+
+    def slide(o: np.ndarray) -> np.ndarray:
         a = np.asarray(base(o), np.float64).copy()
-        a[:3] = direction
+        a[0] = np.clip(a[0] + drift, -1.0, 1.0)
         return a
 
-    return act
+    return slide
 
 
 def _twin(env: Env, ep: _Rollout, ep_seed: int, start: int, cfg: PoolConfig, tail: Policy) -> _Rollout:
@@ -251,6 +271,7 @@ def build_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(), pro
     trap_pairs: list[tuple[int, int]] = []
     checks = {"candidates": 0, "success_differs": 0, "return_agrees_with_success": 0}
     gaps: list[float] = []
+    hand_gaps: list[float] = []
     tries, made_here = 0, cfg.twins_per_episode
     while len(trap_pairs) < cfg.trap_twins and tries < 20 * cfg.trap_twins:
         tries += 1
@@ -287,6 +308,8 @@ def build_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(), pro
         elif abs(gap) < cfg.trap_min_gap:
             continue
         gaps.append(gap)
+        if metaworld:  # how near the miss is: hand positions (obs[:3], metres) at the last step
+            hand_gaps.append(float(np.linalg.norm(orig.obs[-1, :3] - twin.obs[-1, :3])))
         g = len(segs)
         segs += [orig, twin]
         source += [best, twin_source]
@@ -299,11 +322,12 @@ def build_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(), pro
     stack = lambda i: np.stack([s[i] for s in segs])  # noqa: E731
     gaps_a = np.asarray(gaps)
     meta = {
-        "env": env_name, "seed": seed, "builder_version": BUILDER_VERSION, "config": asdict(cfg),
+        "env": env_name, "seed": seed, "builder_version": builder_version(env_name), "config": asdict(cfg),
         "build_s": time.perf_counter() - t0, "segments": len(segs), "trap_twins": len(trap_pairs),
         "trap_checks": {**checks, "return_gap_mean": float(gaps_a.mean()) if len(gaps) else None,
                         "return_gap_abs_median": float(np.median(np.abs(gaps_a))) if len(gaps) else None,
-                        "original_wins_by_return": float((gaps_a > 0).mean()) if len(gaps) else None},
+                        "original_wins_by_return": float((gaps_a > 0).mean()) if len(gaps) else None,
+                        "final_hand_gap_cm_median": 100 * float(np.median(hand_gaps)) if hand_gaps else None},
         "behaviour_returns": {},
     }  # fmt: skip
     names = [n for n, _, _ in behaviours] + ["trap_twin"]
@@ -327,7 +351,7 @@ def default_config(env_name: str) -> PoolConfig:
 def cache_path(env_name: str, seed: int, cfg: PoolConfig, cache_dir: str | Path | None = None) -> Path:
     """``<cache>/<env>-seed<seed>-v<version>-<hash of cfg>.npz``."""
     digest = hashlib.sha1(json.dumps(asdict(cfg), sort_keys=True).encode()).hexdigest()[:10]
-    return Path(cache_dir or DEFAULT_CACHE) / f"{env_name}-seed{seed}-v{BUILDER_VERSION}-{digest}.npz"
+    return Path(cache_dir or DEFAULT_CACHE) / f"{env_name}-seed{seed}-v{builder_version(env_name)}-{digest}.npz"
 
 
 def save_pool(pool: Pool, path: str | Path) -> None:
