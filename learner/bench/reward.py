@@ -333,7 +333,9 @@ def plot_accuracy(rows: list[dict], path: Path, title: str = "") -> None:
             mean = np.array([stats[(m, n)][0] for n in budgets])
             std = np.array([stats[(m, n)][1] for n in budgets])
             (line,) = ax.plot(budgets, mean, marker="o", lw=2, label=m)
-            ax.fill_between(budgets, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+            # An accuracy lives in [0, 1]; a wide std (one seed failing) must not draw a band beyond it.
+            low, high = np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)
+            ax.fill_between(budgets, low, high, color=line.get_color(), alpha=0.15)
         ax.set_xscale("log")
         ax.minorticks_off()
         ax.set_xticks(budgets, [str(n) for n in budgets])
