@@ -157,7 +157,7 @@ def test_serve_label_kill_resume(tmp_path):
         assert len(content) == len(rows) == 6  # no pair posted twice
         assert len(set(acked)) == 6
         children = srv.children()
-        assert len(children) == 2  # the learner and one render worker
+        assert len(children) == 1 + min(2, os.cpu_count() or 1)  # the learner and the default render workers
     finally:
         code = srv.stop()
     assert code == 0, "\n".join(srv.lines[-30:])
