@@ -234,11 +234,13 @@ class _Encoder:
     def discard(self) -> None:
         """Stop feeding, kill ffmpeg and delete its temp files (after ``end()``)."""
         self.cancelled = True
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()  # first: a feeding thread blocked on a stuck ffmpeg's pipe gets EPIPE and ends
         self.pump.join()
-        if self.proc is not None:
+        if self.proc is not None:  # (the thread may have started it after the check above)
             if self.proc.poll() is None:
                 self.proc.kill()
-                self.proc.wait()
+            self.proc.wait()
             if self.proc.stderr is not None:
                 self.proc.stderr.close()
         for tmp in self.temps.values():

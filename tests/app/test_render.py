@@ -103,6 +103,15 @@ def test_failed_encode_leaves_no_file(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
+def test_error_mid_render_kills_both_encoders_and_leaves_no_file(renderer, tmp_path):
+    good = segment("walker_walk", 3, 5)
+    bad = good[:, :-1]  # one state value short: MuJoCo refuses it on the first frame
+    with pytest.raises(Exception, match="size|shape|length|dimension"):
+        renderer.render_clips("walker_walk", [good, bad], tmp_path)
+    assert list(tmp_path.iterdir()) == []  # no clip, no temp file
+
+
 @pytest.mark.parametrize(
     "kwargs", [{"width": 321}, {"height": 8}, {"formats": ("avi",)}, {"formats": ()}, {"bframes": -1}]
 )
