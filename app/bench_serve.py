@@ -146,6 +146,17 @@ class Client:
         return None, time.monotonic() - t0
 
 
+def wait_for(pred, timeout: float = 180.0, every: float = 0.3, what: str = "condition"):
+    """Poll ``pred()`` until it returns something truthy and return that; AssertionError after ``timeout``."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = pred()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
 def add_annotator(researcher: Client, name: str) -> str:
     r = researcher.call("POST", "/api/users", {"name": name, "role": "annotator"})
     r.raise_for_status()

@@ -7,12 +7,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from datetime import timedelta
 
 import pytest
 from sqlmodel import Session
 
+from app.bench_serve import wait_for
 from app.db import transact
 from app.learner_proc import EXIT_BUSY, checkpoint_dir, run_config
 from app.lease import LeaseHeld, acquire, release, renew
@@ -52,16 +52,6 @@ def add_run(engine, run_id="r1", status="running", config=None, method="pebble")
         )
         s.commit()
     return run_id
-
-
-def wait_for(pred, timeout=60.0, every=0.2):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(every)
-    raise AssertionError("timed out")
 
 
 def lease_of(engine, run_id):

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from app.bench_serve import Client, ServeProcess, add_annotator
+from app.bench_serve import Client, ServeProcess, add_annotator, wait_for
 from app.payload import decode_payload
 
 pytestmark = pytest.mark.slow
@@ -34,16 +34,6 @@ SETS = [
     "poll_every=10",
     "steps=1000000",
 ]
-
-
-def wait_for(pred, timeout=180.0, every=0.3, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(every)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def sql(db, query, *args):
