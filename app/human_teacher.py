@@ -337,21 +337,10 @@ class SQLTeacher:
 class HumanTeacher(SQLTeacher):
     """The human-mode teacher; with an ``oracle`` its mode follows ``Run.teacher`` (human/oracle/mixed)."""
 
-    def __init__(
-        self,
-        engine: Engine,
-        run_id: str,
-        env_name: str,
-        segment_length: int,
-        labels_wanted: int = 1,
-        clock: Callable[[], datetime] = utcnow,
-        undo_window_s: float = 20,
-        **kwargs,
-    ):
+    def __init__(self, *args: Any, **kwargs: Any):
+        """SQLTeacher's arguments; only the default ``mode`` differs."""
         kwargs.setdefault("mode", None if kwargs.get("oracle") is not None else "human")
-        super().__init__(
-            engine, run_id, env_name, segment_length, labels_wanted, clock, undo_window_s, **kwargs
-        )
+        super().__init__(*args, **kwargs)
 
 
 class OracleSQLTeacher(SQLTeacher):

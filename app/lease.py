@@ -35,20 +35,13 @@ def acquire(s: Session, run_id: str, holder: str, now: datetime, ttl_s: float = 
     """Take the run's lease for ``holder``; raise ``LeaseHeld`` if a live lease belongs to someone else."""
     until = now + timedelta(seconds=ttl_s)
     pid = int(holder.rsplit(":", 1)[1]) if holder.rsplit(":", 1)[-1].isdigit() else None
+    fields = {"holder": holder, "pid": pid, "started_at": now, "heartbeat_at": now, "expires_at": until}
     won = s.exec(
         update(LearnerLease)
         .where(
             LearnerLease.run_id == run_id, or_(LearnerLease.expires_at < now, LearnerLease.holder == holder)
         )
-        .values(
-            holder=holder,
-            pid=pid,
-            started_at=now,
-            heartbeat_at=now,
-            expires_at=until,
-            resumed_step=None,
-            resumed_labels=None,
-        )
+        .values(**fields, resumed_step=None, resumed_labels=None)
     ).rowcount
     if won != 1:
         current = s.get(LearnerLease, run_id, populate_existing=True)
@@ -59,16 +52,7 @@ def acquire(s: Session, run_id: str, holder: str, now: datetime, ttl_s: float = 
             )
         try:
             with s.begin_nested():
-                s.add(
-                    LearnerLease(
-                        run_id=run_id,
-                        holder=holder,
-                        pid=pid,
-                        started_at=now,
-                        heartbeat_at=now,
-                        expires_at=until,
-                    )
-                )
+                s.add(LearnerLease(run_id=run_id, **fields))
         except IntegrityError as exc:  # a concurrent starter inserted first
             raise LeaseHeld(f"run {run_id} already has a learner") from exc
     s.flush()
