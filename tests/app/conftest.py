@@ -174,23 +174,8 @@ def add_pairs(app, clock, clip_files):
             for _ in range(n):
                 counter["n"] += 1
                 pid = f"{run_id}-p{counter['n']:04d}"
-                s.add(
-                    Pair(
-                        id=pid,
-                        run_id=run_id,
-                        env="walker_walk",
-                        segment_length=H,
-                        payload=encode_payload(pair_arrays(rng)),
-                        tags=[],
-                        meta={"query": "uniform"},
-                        created_at=clock.now + timedelta(microseconds=counter["n"]),
-                        render_status="ready" if ready else "pending",
-                        labels_wanted=k,
-                        left_clip="a.mp4" if ready else None,
-                        right_clip="b.mp4" if ready else None,
-                        fps=30,
-                    )
-                )
+                created = clock.now + timedelta(microseconds=counter["n"])
+                s.add(pair_row(pid, run_id, rng, created, k, ready, tags=[], meta={"query": "uniform"}, fps=30))
                 ids.append(pid)
             s.commit()
         return ids
@@ -231,6 +216,25 @@ def auth_helpers():
     return login, csrf_of
 
 
+def pair_row(
+    pid: str, run_id: str, rng, created_at: datetime, k: int = 1, ready: bool = True, **extra
+) -> Pair:
+    """A walker Pair row with a random payload; ready ones point at clips a.mp4 / b.mp4."""
+    return Pair(
+        id=pid,
+        run_id=run_id,
+        env="walker_walk",
+        segment_length=H,
+        payload=encode_payload(pair_arrays(rng)),
+        render_status="ready" if ready else "pending",
+        labels_wanted=k,
+        created_at=created_at,
+        left_clip="a.mp4" if ready else None,
+        right_clip="b.mp4" if ready else None,
+        **extra,
+    )
+
+
 def insert_pairs(
     engine, n: int, start: datetime, k: int = 1, run_id: str = "run1", seed: int = 0
 ) -> list[str]:
@@ -242,20 +246,7 @@ def insert_pairs(
             s.flush()
         ids = [f"{run_id}-q{i:04d}" for i in range(n)]
         for i, pid in enumerate(ids):
-            s.add(
-                Pair(
-                    id=pid,
-                    run_id=run_id,
-                    env="walker_walk",
-                    segment_length=H,
-                    payload=encode_payload(pair_arrays(rng)),
-                    render_status="ready",
-                    labels_wanted=k,
-                    created_at=start + timedelta(microseconds=i),
-                    left_clip="a.mp4",
-                    right_clip="b.mp4",
-                )
-            )
+            s.add(pair_row(pid, run_id, rng, start + timedelta(microseconds=i), k))
         s.commit()
     return ids
 
