@@ -41,7 +41,8 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
         MAX_FORM_MEMORY_SIZE=settings.max_request_bytes,
     )
 
-    from app import annotate, auth, db, media, research
+    from app.store import db
+    from app.web import annotate, auth, media, research
 
     db.init_app(app, settings.database_url, settings.sqlite_busy_ms)
     app.extensions["preflab.login_limiter"] = auth.LoginLimiter(

@@ -1,21 +1,20 @@
 """Augmentations and losses for semi-supervised reward learning (pure functions on tensors).
 
 SURF's temporal crop, STRAPPER's amplitude scaling, confident pseudo-label targets and the peer term
-of Eq. peerloss. ``cfg`` is a ``learner.semi.SemiConfig``.
+of Eq. peerloss.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from learner.config import SemiConfig
 from learner.reward_model import bt_loss
 
-if TYPE_CHECKING:
-    from learner.semi import SemiConfig
 
 def crop_params(
     shape: tuple[int, ...], seg_len: int, cfg: SemiConfig, rng: np.random.Generator

@@ -1,4 +1,8 @@
-"""A run's whole configuration, the named presets, and ``--set KEY=VALUE`` overrides."""
+"""A run's whole configuration: one frozen dataclass per component, the named presets, ``--set`` overrides.
+
+The component configs live here rather than beside their components so that every module can import
+them without importing each other (``augment`` and ``semi`` both need ``SemiConfig``).
+"""
 
 from __future__ import annotations
 
@@ -6,10 +10,93 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field, fields, replace
 
-from learner.envs import ENVS
-from learner.reward_model import RewardConfig
-from learner.sac import SACConfig
-from learner.semi import SemiConfig
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC hyper-parameters; defaults are the `cpu` preset, the paper's Table `hyper` is `paper`."""
+
+    hidden_dim: int = 256
+    """Units per hidden layer (paper: 1024 DMC, 256 Meta-World)."""
+    hidden_depth: int = 2
+    """Hidden layers (paper: 2 DMC, 3 Meta-World)."""
+    batch_size: int = 256
+    """Minibatch size (paper: 1024 DMC, 512 Meta-World)."""
+    lr: float = 5e-4
+    """Actor and critic learning rate (paper: 5e-4 Walker, 1e-4 Quadruped, 3e-4 Meta-World)."""
+    alpha_lr: float = 1e-4
+    """Temperature learning rate (pytorch_sac / PEBBLE default)."""
+    betas: tuple[float, float] = (0.9, 0.999)
+    """Adam betas (paper)."""
+    tau: float = 0.005
+    """Critic target EMA rate (paper)."""
+    gamma: float = 0.99
+    """Discount (paper)."""
+    init_temperature: float = 0.1
+    """Initial α (paper)."""
+    learnable_temperature: bool = True
+    """Tune α towards the target entropy −|A| (PEBBLE)."""
+    critic_target_update_every: int = 2
+    """Updates between target-network EMA steps (paper)."""
+    actor_update_every: int = 1
+    """Updates between actor/α steps (pytorch_sac)."""
+    log_std_bounds: tuple[float, float] = (-5.0, 2.0)
+    """Range of the actor's log standard deviation (pytorch_sac)."""
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Reward-model hyperparameters; defaults follow PEBBLE / B-Pref (``reward_model.py``)."""
+
+    reward_ensemble_size: int = 3
+    """Members in the ensemble: B-Pref ``ensemble_size=3``, STRAPPER Table hyper."""
+    reward_hidden_dim: int = 256
+    """Units per hidden layer: B-Pref ``gen_net(H=256)``; STRAPPER uses 256 on Meta-World."""
+    reward_hidden_depth: int = 3
+    """Hidden layers (LeakyReLU): B-Pref ``gen_net(n_layers=3)``."""
+    reward_lr: float = 3e-4
+    """Adam learning rate: B-Pref ``reward_lr=0.0003``."""
+    reward_batch_size: int = 128
+    """Labeled pairs per minibatch and member: B-Pref ``train_batch_size=128``."""
+    reward_epochs: int = 50
+    """Max passes over the labels per fit: B-Pref ``reward_update`` (200 default, 10-50 in its scripts)."""
+    reward_target_accuracy: float = 0.97
+    """Stop once the epoch's train accuracy exceeds this: B-Pref ``learn_reward`` (``> 0.97``)."""
+    reward_leaky_slope: float = 0.01
+    """Hidden activation slope: B-Pref uses ``nn.LeakyReLU()`` (PyTorch default 0.01)."""
+
+
+@dataclass(frozen=True)
+class SemiConfig:
+    """Semi-supervised knobs; sources: SURF (``alinlab/SURF`` README and yaml) and STRAPPER §5."""
+
+    unlabeled_ratio: int = 10
+    """Unlabeled pairs per labeled pair: STRAPPER §5.1 and SURF ``inv_label_ratio=10``."""
+    semi_large_budget: int = 1000
+    """Budget from which ``semi_large_budget_ratio`` applies: STRAPPER §5.1."""
+    semi_large_budget_ratio: int = 100
+    """Unlabeled ratio at budgets ≥ ``semi_large_budget``: STRAPPER §5.1 (SURF walker: 100)."""
+    semi_threshold: float = 0.99
+    """τ: a pseudo-label is kept when max(P, 1-P) ≥ τ; SURF README ``threshold_u=0.99`` (yaml 0.95)."""
+    semi_lambda: float = 1.0
+    """λ, weight of the unlabeled loss: SURF ``lambda_u=1``."""
+    semi_mu: int = 4
+    """Unlabeled pairs per labeled pair in a minibatch: SURF README ``mu=4``."""
+    semi_crop_window: int = 5
+    """w: pseudo-labels read steps [w, S-w); crops centre on S-2w steps: SURF ``dataaug_window=5``."""
+    semi_crop_range: int = 5
+    """c: crop length ~ U{S-2w-c, ..., S-2w+c}: SURF ``crop_range=5``."""
+    semi_amp_low: float = 0.995
+    """Amplitude scaling s·z, z ~ U[low, high], lower end: STRAPPER §5.2."""
+    semi_amp_high: float = 1.005
+    """Amplitude scaling upper end: STRAPPER §5.2."""
+    semi_peer_alpha: float = 0.1
+    """α of the peer term (Eq. peerloss has 1; the paper gives no value): PrefLab default, tune it."""
+    semi_iterations: int = 1
+    """Teacher -> student rounds per call (ns, strapper); Algorithm 1 does one per feedback session."""
+    semi_epochs: int | None = None
+    """Exact epochs of every fit here, no accuracy stop (SURF: ``reward_update``); None: PEBBLE's rule."""
+    semi_student_reinit: bool = False
+    """Fresh student weights each round (Noisy Student) instead of continuing the teacher (Algorithm 1)."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +174,8 @@ _PAPER_FEEDBACK = {"walker_walk": 20_000, "quadruped_walk": 30_000}
 
 def preset(name: str, env: str) -> RunConfig:
     """The named preset for ``env``: ``paper`` (Table hyper's sizes, for a GPU) or ``cpu`` (2 cores)."""
+    from learner.envs import ENVS  # mujoco: imported only when a preset is built
+
     if env not in ENVS:
         raise ValueError(f"unknown env {env!r}; choose one of {', '.join(ENVS)}")
     if name not in PRESETS:

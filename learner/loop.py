@@ -19,6 +19,7 @@ import torch
 
 from learner.config import RunConfig
 from learner.envs import make_env
+from learner.loop_state import restore, save
 from learner.metrics import MetricsSink, NullSink
 from learner.queries import select_queries
 from learner.replay import ReplayBuffer
@@ -278,8 +279,6 @@ class Learner:
 
     def save_checkpoint(self) -> Path:
         """Write a checkpoint of everything needed to resume; returns its folder."""
-        from learner.loop_state import save
-
         assert self.checkpoint_dir is not None, "this learner has no checkpoint folder"
         return save(self, self.checkpoint_dir)
 
@@ -288,7 +287,6 @@ class Learner:
                sink: MetricsSink | None = None) -> Learner:
         """A learner restored from the newest complete checkpoint in the folder, else a fresh one."""
         from learner.checkpoint import latest_checkpoint
-        from learner.loop_state import restore
 
         learner = cls(cfg, teacher=teacher, sink=sink, checkpoint_dir=checkpoint_dir)
         path = latest_checkpoint(checkpoint_dir)

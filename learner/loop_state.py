@@ -3,16 +3,36 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 
 from learner.checkpoint import read_checkpoint, write_checkpoint
+from learner.config import RunConfig
 from learner.types import PairBatch, SegmentBatch, concat_pairs
 
-if TYPE_CHECKING:
-    from learner.loop import Learner
+
+class Learner(Protocol):
+    """What a checkpoint saves and restores of a ``learner.loop.Learner`` (named here, not imported:
+    the loop imports this module, so importing it back would make a circle)."""
+
+    cfg: RunConfig
+    agent: Any  # SAC
+    reward_model: Any  # RewardEnsemble | None
+    buffer: Any  # ReplayBuffer
+    teacher: Any  # QueryTeacher
+    oracle: Any  # ScriptedTeacher
+    entropy_reward: Any  # StateEntropyReward
+    env: Any
+    rng: np.random.Generator
+    labeled: PairBatch | None
+    labels: np.ndarray
+    pending: dict[str, PairBatch]
+    step_count: int
+    episode_return: float
+    episode_success: bool
+    obs: np.ndarray
 
 _COUNTERS = ("step_count", "episode", "labels_asked", "labels_used", "sessions", "fits", "unfitted",
              "recent_returns", "last_accuracy", "timings")

@@ -1,8 +1,8 @@
 """Reward ensemble r̂(s, a) learned from segment preferences with the Bradley–Terry model (PEBBLE).
 
-All E members live in one set of batched weights (one ``(E, in, out)`` tensor per layer), so a
-forward pass of the whole ensemble is one ``ensemble_linear`` per layer (a GEMM per member, which MKL runs
-faster than one batched ``bmm``), with no Python loop in the caller.
+All E members live in one ``learner.nets.EnsembleMLP`` (one ``(E, in, out)`` tensor per layer), so a
+forward pass of the whole ensemble is one ``ensemble_linear`` per layer (a GEMM per member, which MKL
+runs faster than one batched ``bmm``), with no Python loop in the caller.
 """
 
 from __future__ import annotations
@@ -10,43 +10,20 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import Tensor
 
-from learner.nets import ensemble_linear
+from learner.config import RewardConfig
+from learner.nets import EnsembleMLP
 from learner.types import PairBatch
 
 #: Rows (state-action steps) per forward chunk in no-grad inference; bounds activation memory.
 _CHUNK_ROWS = 1 << 15
-#: Rows per member and block inside a no-grad forward: activations of 4,096 x 256 floats stay in cache.
-_INFER_ROWS = 4096
-
-
-@dataclass(frozen=True)
-class RewardConfig:
-    """Reward-model hyperparameters; defaults follow PEBBLE / B-Pref (``reward_model.py``)."""
-
-    reward_ensemble_size: int = 3
-    """Members in the ensemble: B-Pref ``ensemble_size=3``, STRAPPER Table hyper."""
-    reward_hidden_dim: int = 256
-    """Units per hidden layer: B-Pref ``gen_net(H=256)``; STRAPPER uses 256 on Meta-World."""
-    reward_hidden_depth: int = 3
-    """Hidden layers (LeakyReLU): B-Pref ``gen_net(n_layers=3)``."""
-    reward_lr: float = 3e-4
-    """Adam learning rate: B-Pref ``reward_lr=0.0003``."""
-    reward_batch_size: int = 128
-    """Labeled pairs per minibatch and member: B-Pref ``train_batch_size=128``."""
-    reward_epochs: int = 50
-    """Max passes over the labels per fit: B-Pref ``reward_update`` (200 default, 10-50 in its scripts)."""
-    reward_target_accuracy: float = 0.97
-    """Stop once the epoch's train accuracy exceeds this: B-Pref ``learn_reward`` (``> 0.97``)."""
-    reward_leaky_slope: float = 0.01
-    """Hidden activation slope: B-Pref uses ``nn.LeakyReLU()`` (PyTorch default 0.01)."""
 
 
 def bt_loss(logits: Tensor, y: Tensor, reduction: str = "mean") -> Tensor:
@@ -64,77 +41,6 @@ def pair_tensor(pairs: PairBatch, device: str | torch.device = "cpu") -> Tensor:
     left = np.concatenate([pairs.left.obs, pairs.left.actions], axis=-1)  # (N, H, D)
     right = np.concatenate([pairs.right.obs, pairs.right.actions], axis=-1)  # (N, H, D)
     return torch.as_tensor(np.stack([left, right], axis=1), dtype=torch.float32, device=device)
-
-
-class BatchedMLP(nn.Module):
-    """E independent MLPs ``D -> hidden^depth -> 1`` (tanh output) held as batched weights."""
-
-    def __init__(self, in_dim: int, cfg: RewardConfig, generator: torch.Generator):
-        super().__init__()
-        e, h = cfg.reward_ensemble_size, cfg.reward_hidden_dim
-        dims = [in_dim] + [h] * cfg.reward_hidden_depth + [1]
-        self.slope = cfg.reward_leaky_slope
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for d_in, d_out in zip(dims[:-1], dims[1:], strict=True):
-            # Same distribution as nn.Linear's default init, U(-1/sqrt(in), 1/sqrt(in)), as B-Pref has.
-            bound = 1.0 / math.sqrt(d_in)
-            w = torch.empty(e, d_in, d_out).uniform_(-bound, bound, generator=generator)  # (E, in, out)
-            b = torch.empty(e, 1, d_out).uniform_(-bound, bound, generator=generator)  # (E, 1, out)
-            self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(b))
-
-    @property
-    def ensemble_size(self) -> int:
-        return self.weights[0].shape[0]
-
-    def forward(self, x: Tensor) -> Tensor:
-        """Per-step rewards ``(E, M)`` for inputs ``(M, D)`` shared by all members or ``(E, M, D)``."""
-        if not torch.is_grad_enabled():
-            return self._infer(x)
-        w0, b0 = self.weights[0], self.biases[0]
-        if x.dim() == 2:
-            # One GEMM for all members on a shared input: (M, D) @ (D, E*H) -> (M, E, H) -> (E, M, H).
-            e, d, hdim = w0.shape
-            h = (x @ w0.permute(1, 0, 2).reshape(d, e * hdim)).view(-1, e, hdim).transpose(0, 1)
-            h = h + b0
-        else:
-            h = ensemble_linear(x, w0, b0)  # (E, M, H)
-        for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
-            h = ensemble_linear(h, w, b, leaky_slope=self.slope)  # leaky_relu(h) @ w + b: (E, M, out)
-        return torch.tanh(h).squeeze(-1)  # (E, M)
-
-    def _infer(self, x: Tensor) -> Tensor:
-        """No-grad forward, member by member over blocks of rows small enough to stay in cache.
-
-        1.3x faster than the batched layout for relabeling and pseudo-labeling (measured here: 11.0 vs
-        14.6 s for 3 members on 1M rows; 4,096-row blocks, 3 MB of activations a layer).
-        """
-        e, m = self.ensemble_size, x.shape[-2]
-        out = x.new_empty(e, m)
-        last = len(self.weights) - 1
-        for k in range(e):
-            xk = x if x.dim() == 2 else x[k]
-            for i in range(0, m, _INFER_ROWS):
-                h = xk[i : i + _INFER_ROWS]
-                for j, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-                    h = torch.addmm(b[k], h, w[k])
-                    if j < last:
-                        F.leaky_relu(h, self.slope, inplace=True)
-                out[k, i : i + len(h)] = torch.tanh(h.squeeze(-1))
-        return out
-
-    def member(self, e: int) -> nn.Sequential:
-        """Member ``e`` as a plain ``nn.Sequential`` copy (for checks and export)."""
-        layers: list[nn.Module] = []
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            lin = nn.Linear(w.shape[1], w.shape[2])
-            with torch.no_grad():
-                lin.weight.copy_(w[e].T)
-                lin.bias.copy_(b[e, 0])
-            layers.append(lin)
-            layers.append(nn.LeakyReLU(self.slope) if i < len(self.weights) - 1 else nn.Tanh())
-        return nn.Sequential(*layers)
 
 
 class LabeledStep(NamedTuple):
@@ -158,7 +64,10 @@ class RewardEnsemble:
         self.obs_dim, self.act_dim, self.cfg = obs_dim, act_dim, cfg
         self.device = torch.device(device)
         gen = torch.Generator().manual_seed(seed)
-        self.net = BatchedMLP(obs_dim + act_dim, cfg, gen).to(self.device)
+        self.net = EnsembleMLP(
+            cfg.reward_ensemble_size, obs_dim + act_dim, 1, cfg.reward_hidden_dim, cfg.reward_hidden_depth,
+            generator=gen, slope=cfg.reward_leaky_slope, tanh_output=True, scalar=True,
+        ).to(self.device)  # r̂(s, a) in [-1, 1], as B-Pref's gen_net(activation="tanh")
         # One Adam over the batched tensors equals E separate Adams: its update is elementwise.
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.reward_lr)
 
@@ -172,7 +81,7 @@ class RewardEnsemble:
         """Per-step rewards ``(E, N, 2, H)`` of pairs ``seg`` ``(N, 2, H, D)`` or ``(E, N, 2, H, D)``."""
         n, h, d = seg.shape[-4], seg.shape[-2], seg.shape[-1]
         x = seg.reshape(-1, d) if seg.dim() == 4 else seg.reshape(seg.shape[0], -1, d)  # (M, D) / (E, M, D)
-        return self.net(x).view(self.ensemble_size, n, 2, h)  # (E, N, 2, H)
+        return self.net(x).view(self.ensemble_size, n, 2, h)  # (E, M) -> (E, N, 2, H)
 
     def pair_logits(self, seg: Tensor, mask: Tensor | None = None) -> Tensor:
         """Logits ``R_left − R_right`` ``(E, N)`` of pairs ``seg`` ``(N, 2, H, D)`` or ``(E, N, 2, H, D)``.

@@ -4,47 +4,15 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from learner.config import SACConfig
 from learner.nets import EnsembleMLP
 from learner.replay import Batch
-
-
-@dataclass(frozen=True)
-class SACConfig:
-    """SAC hyper-parameters; defaults are the `cpu` preset, the paper's Table `hyper` is `paper`."""
-
-    hidden_dim: int = 256
-    """Units per hidden layer (paper: 1024 DMC, 256 Meta-World)."""
-    hidden_depth: int = 2
-    """Hidden layers (paper: 2 DMC, 3 Meta-World)."""
-    batch_size: int = 256
-    """Minibatch size (paper: 1024 DMC, 512 Meta-World)."""
-    lr: float = 5e-4
-    """Actor and critic learning rate (paper: 5e-4 Walker, 1e-4 Quadruped, 3e-4 Meta-World)."""
-    alpha_lr: float = 1e-4
-    """Temperature learning rate (pytorch_sac / PEBBLE default)."""
-    betas: tuple[float, float] = (0.9, 0.999)
-    """Adam betas (paper)."""
-    tau: float = 0.005
-    """Critic target EMA rate (paper)."""
-    gamma: float = 0.99
-    """Discount (paper)."""
-    init_temperature: float = 0.1
-    """Initial α (paper)."""
-    learnable_temperature: bool = True
-    """Tune α towards the target entropy −|A| (PEBBLE)."""
-    critic_target_update_every: int = 2
-    """Updates between target-network EMA steps (paper)."""
-    actor_update_every: int = 1
-    """Updates between actor/α steps (pytorch_sac)."""
-    log_std_bounds: tuple[float, float] = (-5.0, 2.0)
-    """Range of the actor's log standard deviation (pytorch_sac)."""
 
 
 class Actor(nn.Module):

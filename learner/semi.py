@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -28,6 +27,7 @@ from learner.augment import (  # noqa: F401  (re-exported: the methods' building
     peer_loss,
     pseudo_targets,
 )
+from learner.config import SemiConfig
 from learner.reward_model import LabeledStep, RewardEnsemble, bt_loss, pair_tensor
 from learner.types import PairBatch
 
@@ -37,41 +37,10 @@ _LABEL_CHUNK = 256
 CONFIDENCE_BINS = np.linspace(0.5, 1.0, 11)
 
 
-@dataclass(frozen=True)
-class SemiConfig:
-    """Semi-supervised knobs; sources: SURF (``alinlab/SURF`` README and yaml) and STRAPPER §5."""
-
-    unlabeled_ratio: int = 10
-    """Unlabeled pairs per labeled pair: STRAPPER §5.1 and SURF ``inv_label_ratio=10``."""
-    semi_large_budget: int = 1000
-    """Budget from which ``semi_large_budget_ratio`` applies: STRAPPER §5.1."""
-    semi_large_budget_ratio: int = 100
-    """Unlabeled ratio at budgets ≥ ``semi_large_budget``: STRAPPER §5.1 (SURF walker: 100)."""
-    semi_threshold: float = 0.99
-    """τ: a pseudo-label is kept when max(P, 1-P) ≥ τ; SURF README ``threshold_u=0.99`` (yaml 0.95)."""
-    semi_lambda: float = 1.0
-    """λ, weight of the unlabeled loss: SURF ``lambda_u=1``."""
-    semi_mu: int = 4
-    """Unlabeled pairs per labeled pair in a minibatch: SURF README ``mu=4``."""
-    semi_crop_window: int = 5
-    """w: pseudo-labels read steps [w, S-w); crops centre on S-2w steps: SURF ``dataaug_window=5``."""
-    semi_crop_range: int = 5
-    """c: crop length ~ U{S-2w-c, ..., S-2w+c}: SURF ``crop_range=5``."""
-    semi_amp_low: float = 0.995
-    """Amplitude scaling s·z, z ~ U[low, high], lower end: STRAPPER §5.2."""
-    semi_amp_high: float = 1.005
-    """Amplitude scaling upper end: STRAPPER §5.2."""
-    semi_peer_alpha: float = 0.1
-    """α of the peer term (Eq. peerloss has 1; the paper gives no value): PrefLab default, tune it."""
-    semi_iterations: int = 1
-    """Teacher -> student rounds per call (ns, strapper); Algorithm 1 does one per feedback session."""
-    semi_epochs: int | None = None
-    """Exact epochs of every fit here, no accuracy stop (SURF: ``reward_update``); None: PEBBLE's rule."""
-    semi_student_reinit: bool = False
-    """Fresh student weights each round (Noisy Student) instead of continuing the teacher (Algorithm 1)."""
+_DEFAULT = SemiConfig()
 
 
-def unlabeled_ratio_for(budget: int, cfg: SemiConfig = SemiConfig()) -> int:
+def unlabeled_ratio_for(budget: int, cfg: SemiConfig = _DEFAULT) -> int:
     """Unlabeled pairs to sample per labeled pair: 10, or 100 when the budget is ≥ 1000 (STRAPPER §5.1)."""
     return cfg.semi_large_budget_ratio if budget >= cfg.semi_large_budget else cfg.unlabeled_ratio
 

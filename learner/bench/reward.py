@@ -25,8 +25,9 @@ import torch
 
 from learner.bench.pairs_jsonl import read_pairs
 from learner.bench.pool import Pool, PoolConfig, default_config, get_pool
-from learner.reward_model import RewardConfig, RewardEnsemble
-from learner.semi import METHODS, SemiConfig, pseudo_label, train_reward, unlabeled_ratio_for
+from learner.config import RewardConfig, SemiConfig
+from learner.reward_model import RewardEnsemble
+from learner.semi import METHODS, pseudo_label, train_reward, unlabeled_ratio_for
 from learner.teachers import ScriptedTeacher, TeacherConfig, make_teacher
 from learner.types import PairBatch, SegmentBatch
 

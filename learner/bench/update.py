@@ -11,8 +11,9 @@ import time
 import numpy as np
 import torch
 
+from learner.config import SACConfig
 from learner.replay import Batch
-from learner.sac import SAC, SACConfig
+from learner.sac import SAC
 
 #: (hidden_dim, hidden_depth, batch_size): cpu preset, paper Meta-World, paper DMC.
 SIZES = ((256, 2, 256), (256, 3, 512), (1024, 2, 1024))

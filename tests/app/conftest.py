@@ -13,11 +13,12 @@ import pytest
 from sqlalchemy import func, select
 from sqlmodel import Session
 
-from app import create_app, db, queries
-from app.auth import create_user
+from app import create_app
 from app.config import Settings
-from app.models import Label, Pair, Run
-from app.payload import encode_payload
+from app.store import db, queries
+from app.store.models import Label, Pair, Run
+from app.store.payload import encode_payload
+from app.store.users import create_user
 
 OBS, ACT, H = 24, 6, 8  # walker_walk sizes, short segments
 

@@ -22,10 +22,10 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, rule, run_stat
 from sqlalchemy import func, select
 from sqlmodel import Session
 
-from app import queries
-from app.agreement import agreement
-from app.db import transact
-from app.models import Label, Pair
+from app.store import queries
+from app.store.agreement import agreement
+from app.store.engine import transact
+from app.store.models import Label, Pair
 
 SERVER = textwrap.dedent(
     """

@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 from sqlmodel import Session
 
-from app import create_app, db
-from app.auth import create_user
+from app import create_app
 from app.config import Settings
-from app.models import Pair, Run
-from app.payload import encode_payload
+from app.store import db
+from app.store.models import Pair, Run
+from app.store.payload import encode_payload
+from app.store.users import create_user
 
 pytestmark = pytest.mark.slow
 
@@ -58,7 +59,7 @@ def walker_segments(n: int, length: int = 50) -> list[dict[str, np.ndarray]]:
 def server(tmp_path):
     from waitress import create_server
 
-    from app.render_worker import run_worker
+    from app.render.worker import run_worker
 
     settings = Settings(instance_path=tmp_path / "instance", secret_key="e2e")
     app = create_app(settings)

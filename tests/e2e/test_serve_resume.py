@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from app.bench_serve import Client, ServeProcess, add_annotator, wait_for
-from app.payload import decode_payload
+from app.bench.serve import Client, ServeProcess, add_annotator, wait_for
+from app.store.payload import decode_payload
 
 pytestmark = pytest.mark.slow
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from app.cli_bench_reward import reward_command
+from app.cli.bench_reward import reward_command
 from learner.bench.pairs_jsonl import PairFileError, read_pairs, write_pairs
 from learner.bench.pool import PoolConfig, build_pool, cache_path, get_pool, load_pool
 from learner.bench.reward import COLUMNS, _pairs, file_split, pool_split, quick_config

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 from synthetic import make_pairs
 
+from learner.config import RewardConfig
 from learner.queries import SAMPLERS, select_queries
-from learner.reward_model import RewardConfig, RewardEnsemble
+from learner.reward_model import RewardEnsemble
 
 
 class FixedScores:

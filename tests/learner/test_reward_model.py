@@ -8,7 +8,8 @@ import torch
 import torch.nn.functional as F
 from synthetic import make_pairs, oracle_labels
 
-from learner.reward_model import RewardConfig, RewardEnsemble, bt_loss, pair_tensor
+from learner.config import RewardConfig
+from learner.reward_model import RewardEnsemble, bt_loss, pair_tensor
 
 TINY = RewardConfig(reward_hidden_dim=32, reward_hidden_depth=2, reward_batch_size=64, reward_lr=3e-3)
 
@@ -43,7 +44,7 @@ def test_batched_forward_equals_members():
 
 
 def test_no_grad_forward_equals_grad_forward_across_blocks(monkeypatch):
-    import learner.reward_model as rm
+    import learner.nets as rm
 
     monkeypatch.setattr(rm, "_INFER_ROWS", 4)  # blocks of 4 rows: 11 rows end in a partial block
     model = tiny()

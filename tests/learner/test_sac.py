@@ -3,8 +3,9 @@
 import numpy as np
 import torch
 
+from learner.config import SACConfig
 from learner.replay import Batch
-from learner.sac import SAC, SACConfig
+from learner.sac import SAC
 
 TINY = SACConfig(hidden_dim=32, hidden_depth=2, batch_size=64)
 

@@ -10,10 +10,10 @@ from synthetic import make_pairs, oracle_labels
 
 import learner.augment as augment
 import learner.semi as semi
-from learner.reward_model import RewardConfig, RewardEnsemble, pair_tensor
+from learner.config import RewardConfig, SemiConfig
+from learner.reward_model import RewardEnsemble, pair_tensor
 from learner.semi import (
     METHODS,
-    SemiConfig,
     amplitude_scale,
     center_mask,
     crop_mask,

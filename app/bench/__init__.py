@@ -1,0 +1,1 @@
+"""The app's benchmarks (label load, prefetch, render, serve); each prints numbers and writes JSON."""

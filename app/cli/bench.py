@@ -1,0 +1,73 @@
+"""`preflab bench ...`: headless benchmarks (the full loop, SAC update cost)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+
+from app.bench.render import render_command
+from app.cli.bench_reward import reward_command
+from learner.envs import ENV_NAMES
+
+
+def _int_list(value: str) -> list[int]:
+    try:
+        return [int(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated integers, got {value!r}") from None
+
+
+@click.group("bench")
+def bench_group() -> None:
+    """Headless benchmarks; each writes its results into --out."""
+
+
+@bench_group.command("loop")
+@click.option("--env", "env", type=click.Choice(ENV_NAMES), default="walker_walk", show_default=True)
+@click.option("--method", default="pebble", show_default=True,
+              help="Method, or several comma-separated (e.g. pebble,sac: sac = SAC on the true reward).")
+@click.option("--steps", type=click.IntRange(min=1), default=50_000, show_default=True)
+@click.option("--budget", type=click.IntRange(min=0), default=None, help="Max labels (default: the preset's).")
+@click.option("--seeds", default="0", show_default=True, help="Comma-separated seeds.")
+@click.option("--out", type=click.Path(file_okay=False), required=True)
+@click.option("--preset", "preset_name", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override any config field.")
+@click.option("--jobs", type=click.IntRange(min=0), default=0, help="Parallel runs (0: one per core).")
+@click.option("--update-bench/--no-update-bench", default=False,
+              help="Also time one SAC update at cpu and paper sizes, ours vs Stable-Baselines3.")
+def loop_command(env, method, steps, budget, seeds, out, preset_name, overrides, jobs, update_bench) -> None:
+    """Run PEBBLE (or another method) in oracle mode for each seed; write metrics, summary and curves."""
+    from learner.bench.loop import bench_loop
+    from learner.config import apply_overrides, preset
+    from learner.loop import METHODS
+
+    methods = [m.strip() for m in method.split(",") if m.strip()]
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise click.BadParameter(f"unknown method {bad[0]!r}; choose from {', '.join(METHODS)}", param_hint="--method")
+    try:
+        apply_overrides(preset(preset_name, env), list(overrides))  # fail before any work starts
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--set") from None
+    summary = bench_loop(env, methods, steps, budget, _int_list(seeds), out, preset_name, list(overrides), jobs)
+    if update_bench:
+        from learner.bench.update import bench_update
+
+        summary["update_ms"] = bench_update()
+        with open(f"{out}/summary.json", "w") as f:
+            json.dump(summary, f, indent=2, default=str)
+    for m, row in summary["methods"].items():
+        click.echo(f"{m}: {row['steps_per_s']:.1f} steps/s, final return {row['final_return_mean']}, "
+                   f"labels {row['labels_used']}")
+    for m, ratio in summary.get("overhead_vs_sac", {}).items():
+        click.echo(f"{m}: {ratio:.2f}x the time of bare SAC per env step")
+    for row in summary.get("update_ms", []):
+        click.echo(f"update {row['hidden_dim']}x{row['hidden_depth']} batch {row['batch_size']}: "
+                   f"ours {row['ours_ms']:.1f} ms, SB3 {row['sb3_ms']} ms")
+    sys.stdout.flush()
+
+
+bench_group.add_command(render_command)
+bench_group.add_command(reward_command)

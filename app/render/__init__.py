@@ -1,0 +1,1 @@
+"""Stored segment states -> frames (learner.envs) -> encoded clips, and the worker that renders pending pairs."""

@@ -1,0 +1,151 @@
+"""``preflab serve``: the whole product in one process tree — web server, render worker(s), learner.
+
+With no arguments: walker_walk, strapper, a human teacher, SQLite in the instance folder, the ``cpu``
+preset. It migrates the database, creates the first researcher (printing its one-time password) when
+there is none, creates the run (or reuses the newest unfinished one for the same env and method),
+starts waitress (several threads: several annotators at once) and the supervisor, prints the URL, and
+on Ctrl-C / SIGTERM stops everything: learners checkpoint and exit, render workers finish their clip.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+from pathlib import Path
+
+import click
+from sqlalchemy import select
+from sqlmodel import Session
+
+from app.config import Settings, utcnow
+from app.store.engine import transact
+from app.store.models import Annotator, Run
+
+FIRST_RESEARCHER = "researcher"
+UNFINISHED = ("created", "running", "stopped")
+
+
+def ensure_researcher(s: Session) -> str | None:
+    """Create the first researcher if there is none; returns its new password (else None)."""
+    from app.store.users import create_user
+
+    if s.exec(select(Annotator.id).where(Annotator.role == "researcher")).first() is not None:
+        return None
+    return create_user(s, FIRST_RESEARCHER, "researcher")
+
+
+def ensure_run(
+    s: Session, env: str, method: str, teacher: str, budget: int, config: dict
+) -> tuple[Run, bool]:
+    """The newest unfinished run of ``env`` / ``method`` (set running), or a new running one."""
+    from app.store.runs import create_run
+
+    run = (
+        s.exec(
+            select(Run)
+            .where(Run.env == env, Run.method == method, Run.status.in_(UNFINISHED))
+            .order_by(Run.created_at.desc())
+            .limit(1)
+        )
+        .scalars()
+        .first()
+    )
+    reused = run is not None
+    if run is None:
+        run = create_run(s, env, method, teacher, budget, config, utcnow())
+    run.status, run.error, run.updated_at = "running", None, utcnow()
+    s.add(run)
+    s.flush()
+    return run, reused
+
+
+def build_config(env: str, method: str, overrides: tuple[str, ...]):
+    """Validate the learner config early (unknown env / field -> a one-line error)."""
+    from learner.config import apply_overrides, preset
+    from learner.loop import METHODS
+
+    if method not in METHODS:
+        raise click.BadParameter(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    try:
+        return apply_overrides(preset("cpu", env), [f"env={env}", f"method={method}", *overrides])
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
+@click.command("serve")
+@click.option("--env", default="walker_walk", show_default=True, help="Environment of a new run.")
+@click.option("--method", default="strapper", show_default=True, help="Reward-learning method.")
+@click.option(
+    "--teacher", type=click.Choice(["human", "oracle", "mixed"]), default="human", show_default=True
+)
+@click.option(
+    "--db", "db_url", help="SQLAlchemy URL (default: $DATABASE_URL, else the instance's SQLite file)."
+)
+@click.option("--media", "media_dir", type=click.Path(file_okay=False), help="Folder for rendered clips.")
+@click.option("--host", default="127.0.0.1", show_default=True)
+@click.option("--port", default=5000, show_default=True, type=int, help="0 picks a free port.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Learner config field.")
+@click.option("--threads", default=8, show_default=True, help="Web server threads.")
+@click.option(
+    "--render-workers",
+    default=min(2, os.cpu_count() or 1),
+    show_default="2 (1 on one core)",
+    help="Render worker processes; one renders a Meta-World pair in ~2.1 s here, just slower than 2 s a label.",
+)
+@click.option("--undo-seconds", default=20, show_default=True, help="Undo window; labels are used after it.")
+def serve_command(
+    env, method, teacher, db_url, media_dir, host, port, overrides, threads, render_workers, undo_seconds
+) -> None:
+    """Run PrefLab: web server, render worker(s) and the learner, until Ctrl-C / SIGTERM."""
+    from waitress import create_server
+
+    from app import create_app
+    from app.runtime.supervisor import Supervisor
+
+    cfg = build_config(env, method, overrides)
+    settings = Settings.from_env(
+        database_url=db_url, media_dir=Path(media_dir) if media_dir else None, undo_seconds=undo_seconds
+    ).resolved()
+    app = create_app(settings)  # migrates the database
+    engine = app.extensions["preflab.engine"]
+    password = transact(engine, ensure_researcher)
+    config = {"preset": "cpu", "set": list(overrides)}
+    run, reused = transact(engine, ensure_run, env, method, teacher, cfg.loop.budget, config)
+    if reused and json.loads(run.config_json or "{}") != config:
+        click.echo(f"note: run {run.id} keeps the config it was created with: {run.config_json}")
+    server = create_server(app, host=host, port=port, threads=threads, clear_untrusted_proxy_headers=True)
+    url = f"http://{host}:{server.effective_port}/"
+    sup = Supervisor(
+        settings.database_url,
+        settings.instance_path,
+        settings.media_dir,
+        render_workers=render_workers,
+        undo_seconds=undo_seconds,
+        log=lambda m: click.echo(m, err=True),
+    )
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    web = threading.Thread(target=server.run, name="waitress", daemon=True)
+    sup.start()
+    web.start()
+    if password:
+        click.echo(f"first researcher: {FIRST_RESEARCHER}  one-time password: {password}")
+    click.echo(f"run {run.id} ({run.env}, {run.method}, teacher {run.teacher}){' resumed' if reused else ''}")
+    click.echo(f"PrefLab serving on {url}  (pid {os.getpid()}; Ctrl-C to stop)", color=False)
+    try:
+        while not done.wait(0.5):
+            if not web.is_alive():
+                raise click.ClickException("the web server stopped")
+    finally:
+        click.echo("stopping: learners checkpoint, render workers finish their clip ...", err=True)
+        sup.stop()
+        server.close()
+        engine.dispose()
+        click.echo("stopped", err=True)
+
+
+if __name__ == "__main__":
+    serve_command()

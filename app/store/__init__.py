@@ -1,0 +1,1 @@
+"""Everything SQL: tables, engine and migrations, the labeling queue, runs, leases, accounts, JSONL, metrics."""

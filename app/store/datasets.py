@@ -1,0 +1,254 @@
+"""JSONL export and import of labeled pairs (``preflab.pair/1``, see DESIGN.md → Contracts).
+
+Export is deterministic (rows ordered by pair id, source, annotator, label id; keys sorted) and a file
+export is written to a temporary file then renamed. Import checks every line first and writes nothing
+if any is bad; it is keyed on ``pair_id`` (and the annotator), so importing a file twice adds nothing.
+Pseudo-labels live in their own table and are never exported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import Engine, select
+from sqlmodel import Session
+
+from app.config import iso_z
+from app.store.engine import transact
+from app.store.models import Annotator, Label, Pair, Run
+from app.store.payload import decode_payload, encode_payload
+from app.store.validate import SCHEMA, LineError, Record, parse_line, same_pair
+
+MAX_REPORTED_ERRORS = 50
+
+
+class ImportFailed(ValueError):
+    """The file was refused; ``errors`` are ``(line_no, message)``, nothing was written."""
+
+    def __init__(self, errors: list[tuple[int, str]]):
+        self.errors = errors
+        shown = "; ".join(f"line {n}: {m}" for n, m in errors[:5])
+        more = f" (+{len(errors) - 5} more)" if len(errors) > 5 else ""
+        super().__init__(f"{len(errors)} bad line(s): {shown}{more}")
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    """How many rows an import added."""
+
+    pairs_added: int
+    labels_added: int
+    lines: int
+
+
+# ---- export --------------------------------------------------------------------------------------
+
+
+def _iso(ts: datetime) -> str:
+    return iso_z(ts)
+
+
+def _segment(arrays: dict[str, np.ndarray], side: str) -> dict:
+    seg = {"observations": arrays[f"{side}_obs"].tolist(), "actions": arrays[f"{side}_actions"].tolist()}
+    rewards = arrays.get(f"{side}_true_rewards")
+    if rewards is not None and rewards.size:
+        seg["true_rewards"] = rewards.tolist()
+    return seg
+
+
+def export_records(s: Session, run_id: str | None = None, source: str | None = None) -> Iterator[dict]:
+    """One contract record per label, in a fixed order."""
+    stmt = (
+        select(Pair, Label, Annotator.name)
+        .join(Label, Label.pair_id == Pair.id)
+        .outerjoin(Annotator, Annotator.id == Label.annotator_id)
+        .order_by(Pair.id, Label.source, Annotator.name, Label.id)
+    )
+    if run_id:
+        stmt = stmt.where(Pair.run_id == run_id)
+    if source:
+        stmt = stmt.where(Label.source == source)
+    cache: tuple[str, dict] | None = None
+    for pair, label, name in s.exec(stmt.execution_options(yield_per=200)):
+        if cache is None or cache[0] != pair.id:
+            arrays = decode_payload(pair.payload)
+            cache = (pair.id, {"left": _segment(arrays, "left"), "right": _segment(arrays, "right")})
+        rec = {
+            "schema": SCHEMA,
+            "pair_id": pair.id,
+            "run_id": pair.run_id,
+            "env": pair.env,
+            "segment_length": pair.segment_length,
+            **cache[1],
+            "label": label.choice,
+            "source": label.source,
+            "annotator": name if label.source == "human" else (label.oracle_spec or "oracle"),
+            "created_at": _iso(label.created_at),
+        }
+        if label.response_ms is not None:
+            rec["response_ms"] = label.response_ms
+        if pair.tags:
+            rec["tags"] = list(pair.tags)
+        if pair.meta:
+            rec["meta"] = dict(pair.meta)
+        yield rec
+
+
+def export_lines(s: Session, run_id: str | None = None, source: str | None = None) -> Iterator[str]:
+    """The export as ``\\n``-terminated JSON lines (sorted keys, no NaN)."""
+    for rec in export_records(s, run_id, source):
+        yield json.dumps(rec, sort_keys=True, separators=(",", ":"), allow_nan=False) + "\n"
+
+
+def write_export(engine: Engine, out: Path, run_id: str | None = None, source: str | None = None) -> int:
+    """Write the export to ``out`` atomically (temp file, fsync, rename); return the line count."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    n = 0
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f, Session(engine) as s:
+            for line in export_lines(s, run_id, source):
+                f.write(line)
+                n += 1
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return n
+
+
+# ---- import --------------------------------------------------------------------------------------
+
+
+def parse_all(lines: Iterable[str | bytes], spaces: dict[str, tuple[int, int]] | None = None) -> list[Record]:
+    """Check every line; raise ``ImportFailed`` listing each bad line (blank lines are skipped)."""
+    records: list[Record] = []
+    errors: list[tuple[int, str]] = []
+    first: dict[str, Record] = {}
+    keys: dict[tuple[str, str, str], str] = {}
+    for n, raw in enumerate(lines, start=1):
+        try:
+            text = raw.decode("utf-8") if isinstance(raw, bytes) else raw
+        except UnicodeDecodeError:
+            errors.append((n, "not UTF-8"))
+            continue
+        if not text.strip():
+            continue
+        try:
+            rec = parse_line(text, n, spaces)
+            seen = first.setdefault(rec.pair_id, rec)
+            if seen is not rec and not same_pair(seen, rec):
+                raise LineError(f"pair_id {rec.pair_id} differs from line {seen.line_no}")
+            key = (rec.pair_id, rec.source, rec.annotator)
+            if keys.setdefault(key, rec.label) != rec.label:
+                raise LineError(
+                    f"a second, different {rec.source} label by {rec.annotator} for {rec.pair_id}"
+                )
+        except LineError as exc:
+            errors.append((n, str(exc)))
+            continue
+        records.append(rec)
+    if errors:
+        raise ImportFailed(errors[:MAX_REPORTED_ERRORS])
+    return records
+
+
+def _check_against_db(s: Session, records: list[Record]) -> None:
+    errors = []
+    for rec in records:
+        pair = s.get(Pair, rec.pair_id)
+        if pair is not None and (pair.run_id, pair.env, pair.segment_length) != (
+            rec.run_id,
+            rec.env,
+            rec.segment_length,
+        ):
+            errors.append((rec.line_no, f"pair {rec.pair_id} already exists with another run/env/length"))
+    if errors:
+        raise ImportFailed(errors[:MAX_REPORTED_ERRORS])
+
+
+def _annotator_id(s: Session, name: str, cache: dict[str, int]) -> int:
+    if name not in cache:
+        uid = s.exec(select(Annotator.id).where(Annotator.name == name)).scalar_one_or_none()
+        if uid is None:  # a name from another installation: an account that cannot log in
+            user = Annotator(name=name, role="annotator", password_hash="")
+            s.add(user)
+            s.flush()
+            uid = user.id
+        cache[name] = uid
+    return cache[name]
+
+
+def store_records(s: Session, records: list[Record]) -> ImportResult:
+    """Insert what is new in ``records`` in the caller's transaction."""
+    _check_against_db(s, records)
+    pairs = labels = 0
+    users: dict[str, int] = {}
+    for rec in records:
+        if s.get(Run, rec.run_id) is None:
+            s.add(Run(id=rec.run_id, env=rec.env, method="imported", teacher=rec.source, status="finished"))
+            s.flush()
+        pair = s.get(Pair, rec.pair_id)
+        if pair is None:
+            h = rec.segment_length
+            arrays = dict(rec.arrays)
+            arrays.update(left_states=np.zeros((h, 0)), right_states=np.zeros((h, 0)))
+            pair = Pair(
+                id=rec.pair_id,
+                run_id=rec.run_id,
+                env=rec.env,
+                segment_length=h,
+                payload=encode_payload(arrays),
+                tags=rec.tags,
+                meta=rec.meta,
+                render_status="imported",
+                labels_wanted=0,
+                labels_count=0,
+            )
+            s.add(pair)
+            s.flush()
+            pairs += 1
+        if rec.source == "human":
+            uid = _annotator_id(s, rec.annotator, users)
+            dup = select(Label.id).where(Label.pair_id == rec.pair_id, Label.annotator_id == uid)
+        else:
+            uid = None
+            dup = select(Label.id).where(Label.pair_id == rec.pair_id, Label.annotator_id.is_(None))
+        if s.exec(dup).first() is not None:
+            continue
+        s.add(
+            Label(
+                pair_id=rec.pair_id,
+                annotator_id=uid,
+                source=rec.source,
+                choice=rec.label,
+                oracle_spec=None if uid else rec.annotator,
+                created_at=rec.created_at,
+                response_ms=rec.response_ms,
+            )
+        )
+        if rec.source == "human":
+            pair.labels_count += 1
+            pair.labels_wanted = max(pair.labels_wanted, pair.labels_count)
+            s.add(pair)
+        s.flush()
+        labels += 1
+    return ImportResult(pairs_added=pairs, labels_added=labels, lines=len(records))
+
+
+def import_jsonl(
+    engine: Engine, lines: Iterable[str | bytes], spaces: dict[str, tuple[int, int]] | None = None
+) -> ImportResult:
+    """Validate every line, then add all new pairs and labels in one transaction (or none)."""
+    records = parse_all(lines, spaces)
+    return transact(engine, store_records, records)

@@ -1,0 +1,84 @@
+"""Engines and write transactions: SQLite pragmas, ``BEGIN IMMEDIATE`` writes, retries when locked.
+
+SQLite gets WAL, a busy timeout, ``foreign_keys=ON`` and ``BEGIN IMMEDIATE`` for write transactions
+(SQLAlchemy's pysqlite recipe), so a writer takes the lock up front instead of failing on upgrade.
+No Flask here: the learner process, render workers and the CLI use these directly.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import TypeVar
+
+from sqlalchemy import Engine, event
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.pool import StaticPool
+from sqlmodel import Session, create_engine
+
+T = TypeVar("T")
+
+
+WRITE_OPTION = "preflab_write"
+LOCK_RETRIES = 4
+
+
+def make_engine(url: str, busy_ms: int = 20_000) -> Engine:
+    """An engine for ``url``; SQLite connections get the pragmas and immediate write transactions."""
+    if not url.startswith("sqlite"):
+        return create_engine(url, pool_pre_ping=True)
+    kwargs: dict = {"connect_args": {"check_same_thread": False, "timeout": busy_ms / 1000}}
+    if url in ("sqlite://", "sqlite:///:memory:"):
+        kwargs["poolclass"] = StaticPool
+    engine = create_engine(url, **kwargs)
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn, _record):  # noqa: ANN001 - DBAPI objects
+        dbapi_conn.isolation_level = None  # let SQLAlchemy's "begin" event emit BEGIN itself
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute(f"PRAGMA busy_timeout={int(busy_ms)}")
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.execute("PRAGMA synchronous=NORMAL")
+        cur.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn):  # noqa: ANN001
+        immediate = conn.get_execution_options().get(WRITE_OPTION, False)
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+    return engine
+
+
+@contextmanager
+def write_session(engine: Engine) -> Iterator[Session]:
+    """A session whose transaction is a write (``BEGIN IMMEDIATE`` on SQLite); commits on success."""
+    with Session(engine, expire_on_commit=False) as session:
+        session.connection(execution_options={WRITE_OPTION: True})
+        try:
+            yield session
+            session.commit()
+        except BaseException:
+            session.rollback()
+            raise
+
+
+def is_locked(exc: BaseException) -> bool:
+    """True for SQLite's transient "database is locked/busy" errors."""
+    msg = str(getattr(exc, "orig", exc)).lower()
+    return isinstance(exc, OperationalError) and ("locked" in msg or "busy" in msg)
+
+
+def transact(engine: Engine, fn: Callable[..., T], *args, **kwargs) -> T:
+    """Run ``fn(session, *args, **kwargs)`` in one write transaction, retrying a few times if locked."""
+    for attempt in range(LOCK_RETRIES):
+        try:
+            with write_session(engine) as session:
+                return fn(session, *args, **kwargs)
+        except OperationalError as exc:
+            if not is_locked(exc) or attempt == LOCK_RETRIES - 1:
+                raise
+            time.sleep(0.05 * (2**attempt) * (1 + random.random()))
+    raise AssertionError("unreachable")

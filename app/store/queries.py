@@ -1,0 +1,244 @@
+"""The labeling queue: claim the next pair, answer it, take the answer back, count progress.
+
+Every function takes a ``Session`` and an explicit ``now`` (aware UTC), so tests drive time. Writes are
+meant to run inside ``db.transact`` (one short ``BEGIN IMMEDIATE`` transaction each). Claims are a
+conditional UPDATE whose rowcount says who won (RELIABILITY 10); on Postgres candidates are picked
+with ``FOR UPDATE SKIP LOCKED``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+
+from sqlalchemy import and_, exists, func, or_, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlmodel import Session
+
+from app.store.models import CHOICES, Label, Pair
+
+CANDIDATES = 8
+
+
+class QueueError(Exception):
+    """A request the queue refuses; ``status`` is the HTTP status the API answers with."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+def _free(now: datetime):
+    return or_(Pair.reserved_by.is_(None), Pair.reserved_until < now)
+
+
+def _not_labeled_by(annotator_id: int):
+    return ~exists().where(and_(Label.pair_id == Pair.id, Label.annotator_id == annotator_id))
+
+
+def claim_next(
+    session: Session, annotator_id: int, now: datetime, lease_s: int, exclude: tuple[str, ...] = ()
+) -> Pair | None:
+    """Reserve a ready pair for ``annotator_id`` for ``lease_s`` seconds; my live reservation first."""
+    mine = session.exec(
+        select(Pair)
+        .where(Pair.reserved_by == annotator_id, Pair.reserved_until >= now, Pair.id.not_in(exclude))
+        .order_by(Pair.shown_at, Pair.id)
+        .limit(1)
+    ).first()
+    if mine is not None:
+        return mine[0]
+    postgres = session.get_bind().dialect.name == "postgresql"
+    until = now + timedelta(seconds=lease_s)
+    tried: list[str] = []
+    for _ in range(CANDIDATES):
+        wanted = (
+            select(Pair.id)
+            .where(
+                Pair.render_status == "ready",
+                Pair.labels_count < Pair.labels_wanted,
+                _free(now),
+                _not_labeled_by(annotator_id),
+                Pair.id.not_in(tuple(exclude) + tuple(tried)),
+            )
+            .order_by(Pair.created_at, Pair.id)
+            .limit(1)
+        )
+        if postgres:  # lock just this row; concurrent claimers skip to the next one
+            wanted = wanted.with_for_update(skip_locked=True)
+        pair_id = session.exec(wanted).scalar_one_or_none()
+        if pair_id is None:
+            return None
+        won = session.exec(
+            update(Pair)
+            .where(Pair.id == pair_id, Pair.labels_count < Pair.labels_wanted, _free(now))
+            .values(reserved_by=annotator_id, reserved_until=until, shown_at=now)
+        ).rowcount
+        if won == 1:
+            session.flush()
+            return session.get(Pair, pair_id, populate_existing=True)
+        tried.append(pair_id)
+    return None
+
+
+def submit_label(
+    session: Session,
+    pair_id: str,
+    annotator_id: int,
+    choice: str,
+    now: datetime,
+    client_ms: int | None = None,
+) -> Label:
+    """Store ``annotator_id``'s answer; raise ``QueueError`` (404/409/400) and write nothing if refused."""
+    if choice not in CHOICES:
+        raise QueueError(400, f"choice must be one of {', '.join(CHOICES)}")
+    pair = session.get(Pair, pair_id)
+    if pair is None:
+        raise QueueError(404, "unknown pair")
+    if _label_of(session, pair_id, annotator_id) is not None:
+        raise QueueError(409, "you already labeled this pair")
+    if pair.render_status != "ready":
+        raise QueueError(409, "pair is not ready to be labeled")
+    response_ms = _response_ms(
+        pair, annotator_id, now, client_ms
+    )  # before the UPDATE clears shown_at's owner
+    won = session.exec(
+        update(Pair)
+        .where(
+            Pair.id == pair_id,
+            Pair.labels_count < Pair.labels_wanted,
+            or_(Pair.reserved_by == annotator_id, _free(now)),
+        )
+        .values(labels_count=Pair.labels_count + 1, reserved_by=None, reserved_until=None)
+    ).rowcount
+    if won != 1:
+        session.refresh(pair)
+        if pair.labels_count >= pair.labels_wanted:
+            raise QueueError(409, "pair already has all its labels")
+        raise QueueError(409, "pair is reserved by another annotator")
+    label = Label(
+        pair_id=pair_id,
+        annotator_id=annotator_id,
+        source="human",
+        choice=choice,
+        created_at=now,
+        response_ms=response_ms,
+    )
+    session.add(label)
+    try:
+        session.flush()
+    except IntegrityError as exc:  # a concurrent double submit lost the race on the UNIQUE key
+        raise QueueError(409, "you already labeled this pair") from exc
+    return label
+
+
+def _response_ms(pair: Pair, annotator_id: int, now: datetime, client_ms: int | None) -> int | None:
+    """Time from showing to answering: the page's own measure, capped by the server's (preloading)."""
+    server_ms = None
+    if pair.reserved_by == annotator_id and pair.shown_at is not None:
+        server_ms = max(0, int((now - pair.shown_at).total_seconds() * 1000))
+    if client_ms is None or client_ms < 0:
+        return server_ms
+    return client_ms if server_ms is None else min(client_ms, server_ms)
+
+
+def _label_of(session: Session, pair_id: str, annotator_id: int) -> Label | None:
+    return session.exec(
+        select(Label).where(Label.pair_id == pair_id, Label.annotator_id == annotator_id)
+    ).scalar_one_or_none()
+
+
+def undo_label(
+    session: Session, pair_id: str, annotator_id: int, now: datetime, window_s: int, lease_s: int
+) -> None:
+    """Delete my answer if it is younger than ``window_s``; the pair is reserved to me again."""
+    label = _label_of(session, pair_id, annotator_id)
+    if label is None:
+        raise QueueError(404, "no answer of yours on this pair")
+    if (now - label.created_at).total_seconds() > window_s:
+        raise QueueError(409, "too late to undo this answer")
+    session.delete(label)
+    session.exec(
+        update(Pair)
+        .where(Pair.id == pair_id, Pair.labels_count > 0)
+        .values(labels_count=Pair.labels_count - 1)
+    )
+    session.exec(  # hold it for me again unless someone else took it meanwhile
+        update(Pair)
+        .where(Pair.id == pair_id, _free(now))
+        .values(reserved_by=annotator_id, reserved_until=now + timedelta(seconds=lease_s), shown_at=now)
+    )
+
+
+def release(session: Session, pair_id: str, annotator_id: int) -> bool:
+    """Give back my reservation of a pair without answering (e.g. on logout)."""
+    return (
+        session.exec(
+            update(Pair)
+            .where(Pair.id == pair_id, Pair.reserved_by == annotator_id)
+            .values(reserved_by=None, reserved_until=None)
+        ).rowcount
+        == 1
+    )
+
+
+def record_oracle_label(session: Session, pair_id: str, choice: str, spec: str, now: datetime) -> Label:
+    """Store a scripted teacher's label (audit in "mixed" mode); does not count toward k."""
+    if choice not in CHOICES:
+        raise QueueError(400, f"choice must be one of {', '.join(CHOICES)}")
+    label = Label(
+        pair_id=pair_id, annotator_id=None, source="oracle", oracle_spec=spec, choice=choice, created_at=now
+    )
+    session.add(label)
+    session.flush()
+    return label
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What the progress line shows."""
+
+    done_today: int
+    done_total: int
+    queue_left: int
+
+
+def progress(session: Session, annotator_id: int, now: datetime) -> Progress:
+    """My answers today (UTC) and in all, and how many ready pairs I could still be given."""
+    midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
+    mine = select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)
+    today = session.exec(mine.where(Label.created_at >= midnight)).scalar_one()
+    total = session.exec(mine).scalar_one()
+    left = session.exec(
+        select(func.count())
+        .select_from(Pair)
+        .where(
+            Pair.render_status == "ready",
+            Pair.labels_count < Pair.labels_wanted,
+            or_(_free(now), Pair.reserved_by == annotator_id),
+            _not_labeled_by(annotator_id),
+        )
+    ).scalar_one()
+    return Progress(done_today=today, done_total=total, queue_left=left)
+
+
+def labels_after(session: Session, run_id: str, after_id: int, settled_before: datetime) -> list[Label]:
+    """Human labels of ``run_id`` with id > ``after_id`` created before ``settled_before``.
+
+    For the human teacher: pass ``now - undo window`` so an answer is consumed only once it can no
+    longer be taken back.
+    """
+    return list(
+        session.exec(
+            select(Label)
+            .join(Pair, Pair.id == Label.pair_id)
+            .where(
+                Pair.run_id == run_id,
+                Label.id > after_id,
+                Label.source == "human",
+                Label.created_at < settled_before,
+            )
+            .order_by(Label.id)
+        ).scalars()
+    )

@@ -1,0 +1,149 @@
+"""Runs as the researcher steers them: list, create, start/stop, switch teacher; metrics for plots.
+
+These functions only change database state. The supervisor (``app/supervisor.py``) watches it: a run
+whose status becomes ``running`` gets a learner process, one set to ``stopped`` has its learner told
+to checkpoint and exit; the learner itself sets ``finished`` / ``failed`` (with ``error``).
+"""
+
+from __future__ import annotations
+
+import json
+import uuid
+from datetime import datetime
+
+from sqlalchemy import select, update
+from sqlmodel import Session
+
+from app.config import iso_z
+from app.store.models import TEACHERS, Metric, PseudoLabelRound, Run
+from app.store.queries import QueueError
+
+#: status -> statuses a researcher may move it to
+TRANSITIONS: dict[str, dict[str, tuple[str, ...]]] = {
+    "start": {"running": ("created", "stopped", "failed")},
+    "stop": {"stopped": ("created", "running")},
+}
+
+
+def run_public(run: Run) -> dict:
+    """The ``GET /api/runs`` shape of one run (plus a few extras the dashboard shows)."""
+    return {
+        "run_id": run.id,
+        "env": run.env,
+        "method": run.method,
+        "teacher": run.teacher,
+        "status": run.status,
+        "env_steps": run.env_steps,
+        "labels_used": run.labels_used,
+        "budget": run.budget,
+        "waiting_labels": run.waiting_labels,
+        "audit_fraction": run.audit_fraction,
+        "error": run.error,
+        "updated_at": iso_z(run.updated_at),
+    }
+
+
+def list_runs(s: Session) -> list[Run]:
+    """All runs, newest first."""
+    return list(s.exec(select(Run).order_by(Run.created_at.desc(), Run.id)).scalars())
+
+
+def create_run(
+    s: Session,
+    env: str,
+    method: str,
+    teacher: str,
+    budget: int,
+    config: dict,
+    now: datetime,
+    run_id: str | None = None,
+) -> Run:
+    """Add a run in status ``created`` (the supervisor starts it once it is set to ``running``)."""
+    if teacher not in TEACHERS:
+        raise QueueError(400, f"teacher must be one of {', '.join(TEACHERS)}")
+    run = Run(
+        id=run_id or uuid.uuid4().hex[:12],
+        env=env,
+        method=method,
+        teacher=teacher,
+        budget=budget,
+        config_json=json.dumps(config, sort_keys=True),
+        created_at=now,
+        updated_at=now,
+    )
+    s.add(run)
+    s.flush()
+    return run
+
+
+def change_status(s: Session, run_id: str, action: str, now: datetime) -> Run:
+    """``action`` is "start" or "stop"; 404 unknown run, 409 when the run's status does not allow it."""
+    ((target, allowed),) = TRANSITIONS[action].items()
+    changed = s.exec(
+        update(Run).where(Run.id == run_id, Run.status.in_(allowed)).values(status=target, updated_at=now)
+    ).rowcount
+    run = s.get(Run, run_id, populate_existing=True)
+    if run is None:
+        raise QueueError(404, "unknown run")
+    if changed != 1:
+        raise QueueError(409, f"cannot {action} a run that is {run.status}")
+    return run
+
+
+def set_teacher(
+    s: Session, run_id: str, teacher: str, now: datetime, audit_fraction: float | None = None
+) -> Run:
+    """Switch who labels a run's queries: ``human``, ``oracle`` or ``mixed`` (oracle audits a share)."""
+    if teacher not in TEACHERS:
+        raise QueueError(400, f"teacher must be one of {', '.join(TEACHERS)}")
+    if audit_fraction is not None and not 0.0 <= audit_fraction <= 1.0:
+        raise QueueError(400, "audit_fraction must be between 0 and 1")
+    run = s.get(Run, run_id)
+    if run is None:
+        raise QueueError(404, "unknown run")
+    run.teacher, run.updated_at = teacher, now
+    if audit_fraction is not None:
+        run.audit_fraction = audit_fraction
+    s.add(run)
+    s.flush()
+    return run
+
+
+def metrics_after(s: Session, run_id: str, after_id: int = 0, limit: int = 5000) -> list[dict]:
+    """Learning-curve points of a run with id > ``after_id`` (the page polls incrementally)."""
+    rows = s.exec(
+        select(Metric).where(Metric.run_id == run_id, Metric.id > after_id).order_by(Metric.id).limit(limit)
+    ).scalars()
+    return [
+        {
+            "id": m.id,
+            "env_step": m.env_step,
+            "labels_used": m.labels_used,
+            "episode_return": m.episode_return,
+            "success": m.success,
+            "reward_accuracy": m.reward_accuracy,
+        }
+        for m in rows
+    ]
+
+
+def pseudo_rounds(s: Session, run_id: str, last: int = 20) -> list[dict]:
+    """The latest pseudo-labeling rounds of a run, newest last."""
+    rows = list(
+        s.exec(
+            select(PseudoLabelRound)
+            .where(PseudoLabelRound.run_id == run_id)
+            .order_by(PseudoLabelRound.round.desc())
+            .limit(last)
+        ).scalars()
+    )
+    return [
+        {
+            "round": r.round,
+            "n_candidates": r.n_candidates,
+            "n_passed": r.n_passed,
+            "threshold": r.threshold,
+            "histogram": r.histogram,
+        }
+        for r in reversed(rows)
+    ]

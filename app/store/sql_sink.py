@@ -1,0 +1,109 @@
+"""The learner's metrics sink under the app: ``Metric`` rows, pseudo-label rounds and the run's counters.
+
+Records (``learner.metrics.MetricsSink``) and what each writes, in one short transaction:
+
+- ``episode``  -> a ``Metric`` row (return, success, labels used, reward accuracy); ``Run.env_steps``,
+  ``Run.labels_used``.
+- ``feedback`` -> a ``Metric`` row (reward accuracy at that label count); with ``confidence_hist`` a
+  ``PseudoLabelRound`` (candidates, how many passed τ, the histogram); the run's counters.
+- ``waiting``  -> ``Run.waiting_labels`` = ``outstanding`` (the research page's "waiting for N labels").
+
+Any record carrying ``outstanding`` updates ``waiting_labels``. Values are plain numbers: NaN becomes
+NULL. The sink never raises on a busy database for long: ``db.transact`` retries "database is locked".
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from datetime import datetime
+
+from sqlalchemy import Engine, func, select, update
+from sqlmodel import Session
+
+from app.config import utcnow
+from app.store.engine import transact
+from app.store.models import Metric, PseudoLabelRound, Run
+
+DEFAULT_THRESHOLD = 0.99  # learner.semi's default τ when a record does not say
+
+
+def _num(x) -> float | None:
+    """A finite float, or None for missing / NaN / inf."""
+    if x is None:
+        return None
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+class SQLSink:
+    """``MetricsSink`` writing a run's learning curve and counters to the PrefLab database."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        run_id: str,
+        clock: Callable[[], datetime] = utcnow,
+        threshold: float = DEFAULT_THRESHOLD,
+    ):
+        self.engine, self.run_id, self.clock, self.threshold = engine, run_id, clock, threshold
+
+    def write(self, record: dict) -> None:
+        """Store one record (see the module docstring)."""
+        transact(self.engine, self._write, dict(record), self.clock())
+
+    def progress(self, env_steps: int, labels_used: int, waiting: int | None = None) -> None:
+        """Update the run's counters only (the learner process's heartbeat calls this)."""
+        values: dict = {
+            "env_steps": int(env_steps),
+            "labels_used": int(labels_used),
+            "updated_at": self.clock(),
+        }
+        if waiting is not None:
+            values["waiting_labels"] = int(waiting)
+        transact(self.engine, lambda s: s.exec(update(Run).where(Run.id == self.run_id).values(**values)))
+
+    def _write(self, s: Session, rec: dict, now: datetime) -> None:
+        event = rec.get("event")
+        step = int(rec.get("env_step", 0) or 0)
+        run_values: dict = {"updated_at": now}
+        if event in ("episode", "feedback"):
+            s.add(
+                Metric(
+                    run_id=self.run_id,
+                    env_step=step,
+                    labels_used=int(rec.get("labels_used", 0) or 0),
+                    episode_return=_num(rec.get("episode_return")),
+                    success=_num(rec.get("success")),
+                    reward_accuracy=_num(rec.get("reward_accuracy")),
+                    created_at=now,
+                )
+            )
+            run_values.update(env_steps=step, labels_used=int(rec.get("labels_used", 0) or 0))
+        # pebble reports an empty histogram: a round with no unlabeled candidates is not a round.
+        if event == "feedback" and rec.get("confidence_hist") is not None and rec.get("pseudo_label_candidates"):
+            last = s.exec(
+                select(func.max(PseudoLabelRound.round)).where(PseudoLabelRound.run_id == self.run_id)
+            ).scalar_one()
+            s.add(
+                PseudoLabelRound(
+                    run_id=self.run_id,
+                    round=(last or 0) + 1,
+                    n_candidates=int(rec.get("pseudo_label_candidates", 0) or 0),
+                    n_passed=int(rec.get("pseudo_labels", 0) or 0),
+                    threshold=_num(rec.get("semi_threshold")) or self.threshold,
+                    histogram={
+                        "edges": [float(e) for e in rec.get("confidence_bins") or []],
+                        "counts": [int(c) for c in rec["confidence_hist"]],
+                    },
+                    created_at=now,
+                )
+            )
+        if "outstanding" in rec:
+            run_values["waiting_labels"] = int(rec["outstanding"] or 0)
+        if event == "waiting":
+            run_values["env_steps"] = step
+        s.exec(update(Run).where(Run.id == self.run_id).values(**run_values))

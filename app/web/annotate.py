@@ -1,0 +1,104 @@
+"""Blueprint: the annotator's labeling page and its JSON API (thin views over ``app.store.queries``)."""
+
+from __future__ import annotations
+
+from flask import Blueprint, abort, current_app, jsonify, render_template, request, url_for
+
+from app.config import Settings, iso_z
+from app.store import db, queries
+from app.store.models import Pair
+from app.web.auth import current_user
+
+bp = Blueprint("annotate", __name__)
+
+
+def _settings() -> Settings:
+    return current_app.config["PREFLAB"]
+
+
+def _me() -> int:
+    user = current_user()
+    assert user is not None and user.id is not None  # the login guard ran first
+    return user.id
+
+
+def _json_body() -> dict:
+    body = request.get_json(silent=True)
+    if not isinstance(body, dict):
+        abort(400, "body must be a JSON object")
+    return body
+
+
+def _clip_urls(pair: Pair, side: str) -> dict[str, str | None]:
+    mp4, webm = getattr(pair, f"{side}_clip"), getattr(pair, f"{side}_clip_webm")
+    return {
+        f"{side}_url": url_for("media.clip", name=mp4) if mp4 else None,
+        f"{side}_webm_url": url_for("media.clip", name=webm) if webm else None,
+    }
+
+
+def pair_public(pair: Pair, fps: int) -> dict:
+    """What an annotator may see of a pair: clips and timing, never rewards or metadata."""
+    return {
+        "pair_id": pair.id,
+        **_clip_urls(pair, "left"),
+        **_clip_urls(pair, "right"),
+        "segment_length": pair.segment_length,
+        "fps": pair.fps or fps,
+        "reserved_until": iso_z(pair.reserved_until) if pair.reserved_until else None,
+    }
+
+
+@bp.get("/")
+def page():
+    """The labeling page."""
+    s = _settings()
+    return render_template("annotate/label.html", user=current_user(), undo_seconds=s.undo_seconds)
+
+
+@bp.get("/api/pairs/next")
+def next_pair():
+    """Reserve and describe the next pair for me (200), or 204 when the queue is empty."""
+    s = _settings()
+    exclude = tuple(x for x in request.args.get("exclude", "").split(",") if x)[:8]
+    pair = db.write(queries.claim_next, _me(), s.clock(), s.lease_seconds, exclude)
+    if pair is None:
+        return "", 204
+    return jsonify(pair_public(pair, s.clip_fps))
+
+
+@bp.post("/api/pairs/<pair_id>/label")
+def label(pair_id: str):
+    """Store my answer: 201 once committed; 400 bad choice, 404 unknown pair, 409 repeat/reserved."""
+    s = _settings()
+    body = _json_body()
+    choice = body.get("choice")
+    client_ms = body.get("response_ms")
+    if not isinstance(choice, str):
+        abort(400, "choice must be a string")
+    if client_ms is not None and (not isinstance(client_ms, int) or isinstance(client_ms, bool)):
+        abort(400, "response_ms must be an integer")
+    try:
+        saved = db.write(queries.submit_label, pair_id, _me(), choice, s.clock(), client_ms)
+    except queries.QueueError as exc:
+        abort(exc.status, exc.message)
+    return jsonify({"pair_id": pair_id, "choice": saved.choice, "label_id": saved.id}), 201
+
+
+@bp.post("/api/pairs/<pair_id>/undo")
+def undo(pair_id: str):
+    """Take back my last answer on this pair within the undo window; the pair is mine again."""
+    s = _settings()
+    try:
+        db.write(queries.undo_label, pair_id, _me(), s.clock(), s.undo_seconds, s.lease_seconds)
+    except queries.QueueError as exc:
+        abort(exc.status, exc.message)
+    pair = db.session().get(Pair, pair_id, populate_existing=True)
+    return jsonify(pair_public(pair, s.clip_fps))
+
+
+@bp.get("/api/me/progress")
+def my_progress():
+    """My answers today and in all, and how many pairs are left for me."""
+    p = queries.progress(db.session(), _me(), _settings().clock())
+    return jsonify({"done_today": p.done_today, "done_total": p.done_total, "queue_left": p.queue_left})

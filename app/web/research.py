@@ -1,0 +1,169 @@
+"""Blueprint: the researcher area — runs, teacher switch, live plots, pseudo-labels, agreement, data."""
+
+from __future__ import annotations
+
+from flask import (
+    Blueprint,
+    Response,
+    abort,
+    current_app,
+    jsonify,
+    render_template,
+    request,
+    stream_with_context,
+)
+from sqlmodel import Session
+
+from app.config import Settings
+from app.store import agreement, db, runs, users
+from app.store.datasets import ImportFailed, export_lines, import_jsonl
+from app.store.models import LABEL_SOURCES
+from app.store.queries import QueueError
+from app.web import auth
+
+bp = Blueprint("research", __name__)
+
+
+@bp.before_request
+@auth.role_required("researcher")
+def _researchers_only():
+    """Every route of this blueprint is for researchers (the login guard already ran)."""
+    return None
+
+
+def _settings() -> Settings:
+    return current_app.config["PREFLAB"]
+
+
+def _body() -> dict:
+    body = request.get_json(silent=True)
+    if not isinstance(body, dict):
+        abort(400, "body must be a JSON object")
+    return body
+
+
+def _refused(exc: QueueError):
+    abort(exc.status, exc.message)
+
+
+@bp.get("/research")
+def dashboard():
+    """The dashboard page; its script polls the JSON routes below."""
+    return render_template("research/dashboard.html", user=auth.current_user())
+
+
+@bp.get("/api/runs")
+def list_runs():
+    """All runs (contract shape)."""
+    return jsonify([runs.run_public(r) for r in runs.list_runs(db.session())])
+
+
+@bp.post("/api/runs")
+def create_run():
+    """Add a run in status ``created``: ``{"env", "method", "teacher", "budget", "config"}``."""
+    body = _body()
+    env, method = body.get("env"), body.get("method")
+    budget, config = body.get("budget", 0), body.get("config", {})
+    if not (isinstance(env, str) and env and isinstance(method, str) and method):
+        abort(400, "env and method are required strings")
+    if not isinstance(budget, int) or isinstance(budget, bool) or budget < 0 or not isinstance(config, dict):
+        abort(400, "budget must be a non-negative integer and config an object")
+    try:
+        run = db.write(
+            runs.create_run, env, method, body.get("teacher", "human"), budget, config, _settings().clock()
+        )
+    except QueueError as exc:
+        _refused(exc)
+    return jsonify(runs.run_public(run)), 201
+
+
+@bp.post("/api/runs/<run_id>/<action>")
+def run_action(run_id: str, action: str):
+    """``start`` / ``stop`` a run (sets its status; the supervisor reacts)."""
+    if action not in runs.TRANSITIONS:
+        abort(404, "unknown action")
+    try:
+        run = db.write(runs.change_status, run_id, action, _settings().clock())
+    except QueueError as exc:
+        _refused(exc)
+    return jsonify(runs.run_public(run))
+
+
+@bp.put("/api/runs/<run_id>/teacher")
+def run_teacher(run_id: str):
+    """Switch the teacher: ``{"teacher": "human|oracle|mixed", "audit_fraction": 0.1}``."""
+    body = _body()
+    teacher, fraction = body.get("teacher"), body.get("audit_fraction")
+    if fraction is not None and (not isinstance(fraction, int | float) or isinstance(fraction, bool)):
+        abort(400, "audit_fraction must be a number")
+    if not isinstance(teacher, str):
+        abort(400, "teacher must be a string")
+    try:
+        run = db.write(runs.set_teacher, run_id, teacher, _settings().clock(), fraction)
+    except QueueError as exc:
+        _refused(exc)
+    return jsonify(runs.run_public(run))
+
+
+@bp.get("/api/runs/<run_id>/metrics")
+def run_metrics(run_id: str):
+    """Learning-curve points after ``?after=<id>``."""
+    after = request.args.get("after", 0, type=int)
+    return jsonify(runs.metrics_after(db.session(), run_id, after))
+
+
+@bp.get("/api/runs/<run_id>/pseudo")
+def run_pseudo(run_id: str):
+    """Pseudo-labeling rounds (confidence histograms, how many passed)."""
+    return jsonify(runs.pseudo_rounds(db.session(), run_id))
+
+
+@bp.get("/api/agreement")
+def run_agreement():
+    """Inter-annotator agreement and agreement with the oracle (``?run=<id>`` optional)."""
+    return jsonify(agreement.agreement(agreement.label_rows(db.session(), request.args.get("run"))))
+
+
+@bp.post("/api/users")
+def add_user():
+    """Create an account ``{"name", "role"}``; the answer carries its password, once."""
+    body = _body()
+    name, role = body.get("name"), body.get("role", "annotator")
+    if not isinstance(name, str) or not isinstance(role, str):
+        abort(400, "name and role must be strings")
+    try:
+        password = db.write(users.create_user, name, role)
+    except ValueError as exc:
+        abort(409 if "exists" in str(exc) else 400, str(exc))
+    return jsonify({"name": name, "role": role, "password": password}), 201
+
+
+@bp.get("/export.jsonl")
+def export():
+    """Stream labeled pairs as JSONL (``?run=<id>&source=human|oracle``)."""
+    run_id, source = request.args.get("run") or None, request.args.get("source") or None
+    if source is not None and source not in LABEL_SOURCES:
+        abort(400, f"source must be one of {', '.join(LABEL_SOURCES)}")
+    engine = db.engine()
+
+    def generate():
+        with Session(engine) as s:
+            yield from export_lines(s, run_id, source)
+
+    headers = {"Content-Disposition": 'attachment; filename="preflab-labels.jsonl"'}
+    return Response(stream_with_context(generate()), mimetype="application/x-ndjson", headers=headers)
+
+
+@bp.post("/import")
+def import_():
+    """Import JSONL (raw body or a ``file`` upload): 201 with counts, 400 with line errors, 413 too big."""
+    upload = request.files.get("file")
+    data = upload.read() if upload is not None else request.get_data()
+    try:
+        result = import_jsonl(db.engine(), data.splitlines())
+    except ImportFailed as exc:
+        body = {"error": str(exc), "errors": [{"line": n, "message": m} for n, m in exc.errors]}
+        return jsonify(body), 400
+    return jsonify(
+        {"pairs_added": result.pairs_added, "labels_added": result.labels_added, "lines": result.lines}
+    ), 201

@@ -1,0 +1,176 @@
+"""One learner per run (lease), crash recording, restarts and clean stops of the supervised processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from datetime import timedelta
+
+import pytest
+from sqlmodel import Session
+
+from app.bench.serve import wait_for
+from app.runtime.learner_proc import EXIT_BUSY, checkpoint_dir, run_config
+from app.runtime.supervisor import Supervisor
+from app.store.engine import transact
+from app.store.lease import LeaseHeld, acquire, release, renew
+from app.store.models import LearnerLease, Run
+
+TINY = [
+    "seed_steps=50",
+    "unsup_steps=100",
+    "feedback_every=200",
+    "queries_per_session=2",
+    "budget=4",
+    "segment_length=10",
+    "sac.hidden_dim=16",
+    "sac.batch_size=16",
+    "reward_hidden_dim=16",
+    "reward_epochs=2",
+    "checkpoint_every=100",
+    "eval_pairs=16",
+    "threads=1",
+    "steps=100000",
+]
+
+
+def add_run(engine, run_id="r1", status="running", config=None, method="pebble"):
+    with Session(engine) as s:
+        s.add(
+            Run(
+                id=run_id,
+                env="cartpole_swingup",
+                method=method,
+                teacher="human",
+                status=status,
+                budget=4,
+                config_json=json.dumps(config if config is not None else {"set": TINY}),
+            )
+        )
+        s.commit()
+    return run_id
+
+
+def lease_of(engine, run_id):
+    with Session(engine) as s:
+        return s.get(LearnerLease, run_id)
+
+
+def run_of(engine, run_id):
+    with Session(engine) as s:
+        return s.get(Run, run_id)
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is dead too
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def test_a_second_learner_for_a_run_is_refused_until_the_lease_expires(engine, clock):
+    add_run(engine)
+    transact(engine, acquire, "r1", "host:1", clock())
+    with pytest.raises(LeaseHeld, match="already has a learner"):
+        transact(engine, acquire, "r1", "host:2", clock())
+    assert transact(engine, renew, "r1", "host:1", clock())
+    clock.advance(16)  # no heartbeat: the holder is presumed dead
+    lease = transact(engine, acquire, "r1", "host:2", clock())
+    assert lease.holder == "host:2" and lease.pid == 2
+    assert not transact(engine, renew, "r1", "host:1", clock())  # the old one learns it lost the run
+    assert not transact(engine, release, "r1", "host:1")
+    assert transact(engine, release, "r1", "host:2")
+    transact(engine, acquire, "r1", "host:3", clock() + timedelta(seconds=1))
+
+
+def test_learner_process_refuses_to_start_on_a_leased_run(app, engine, clock):
+    from app.config import utcnow
+
+    add_run(engine)
+    transact(engine, acquire, "r1", "otherhost:1", utcnow())
+    url = str(engine.url)
+    proc = subprocess.run(
+        [sys.executable, "-m", "app.runtime.learner_proc", "r1", "--db", url, "--instance", str(app.instance_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == EXIT_BUSY, proc.stderr
+    assert "already has a learner" in proc.stderr
+    assert lease_of(engine, "r1").holder == "otherhost:1"  # untouched
+
+
+def test_run_config_reads_presets_sets_and_budget(engine):
+    add_run(engine, config={"preset": "cpu", "set": ["unsup_steps=123"], "feedback_every": 77})
+    cfg = run_config(run_of(engine, "r1"))
+    assert (cfg.loop.env, cfg.loop.method, cfg.loop.unsup_steps) == ("cartpole_swingup", "pebble", 123)
+    assert (cfg.loop.feedback_every, cfg.loop.budget) == (77, 4)
+
+
+def test_a_crashing_learner_marks_its_run_failed_with_the_traceback(app, engine):
+    add_run(engine, config={"set": ["no_such_field=1"]})
+    sup = Supervisor(
+        str(engine.url),
+        app.instance_path,
+        app.config["PREFLAB"].media_dir,
+        render_workers=0,
+        log=lambda m: None,
+    )
+    try:
+        sup.tick()
+        run = wait_for(lambda: (r := run_of(engine, "r1")).status == "failed" and r, timeout=120)
+        assert "unknown config field 'no_such_field'" in run.error and "Traceback" in run.error
+        wait_for(lambda: not sup.pids() or sup.tick() or not sup.pids(), timeout=30)
+        sup.tick()
+        assert "r1" not in sup.learners  # a failed run is not restarted
+        assert lease_of(engine, "r1") is None
+    finally:
+        sup.stop()
+
+
+@pytest.mark.slow
+def test_supervisor_restarts_a_killed_learner_from_its_checkpoint_and_stops_cleanly(app, engine):
+    add_run(engine)
+    media = app.config["PREFLAB"].media_dir
+    sup = Supervisor(
+        str(engine.url), app.instance_path, media, render_workers=1, poll_s=0.3, log=lambda m: print(m)
+    )
+    sup.start()
+    try:
+        first = wait_for(lambda: (x := lease_of(engine, "r1")) and x.resumed_step is not None and x, 120)
+        assert first.resumed_step == 0
+        ckpts = checkpoint_dir(app.instance_path, "r1")
+        wait_for(lambda: ckpts.is_dir() and len(list(ckpts.glob("ckpt-*"))) >= 2, 180)
+        pids = sup.pids()
+        assert set(pids) == {"r1", "render-0"}
+        ours = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, pids["r1"]) == min(19, ours + sup.learner_nice)
+        assert os.getpriority(os.PRIO_PROCESS, pids["render-0"]) == ours  # people wait on renders
+        os.kill(pids["r1"], signal.SIGKILL)
+        second = wait_for(
+            lambda: (x := lease_of(engine, "r1")) and x.pid != first.pid and x.resumed_step is not None and x,
+            120,
+        )
+        assert second.resumed_step >= 100  # resumed from a checkpoint, not from scratch
+        assert run_of(engine, "r1").status == "running"
+        # A researcher presses Stop: the learner checkpoints and exits; the render worker stays.
+        with Session(engine) as s:
+            r = s.get(Run, "r1")
+            r.status = "stopped"
+            s.add(r)
+            s.commit()
+        wait_for(lambda: "r1" not in sup.pids(), 120)
+        assert lease_of(engine, "r1") is None
+        children = list(sup.pids().values())
+    finally:
+        sup.stop()
+    assert children and not any(alive(p) for p in children)
+    assert not alive(pids["r1"])

@@ -1,0 +1,136 @@
+"""The same app on a real PostgreSQL server started by the test run (RELIABILITY 10 and 17 on Postgres).
+
+Skipped when no PostgreSQL binaries (``initdb``) or no psycopg driver are installed.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import tempfile
+import uuid
+from pathlib import Path
+
+import pytest
+from sqlalchemy import text
+
+from app import create_app
+from app.config import Settings
+from app.store.engine import make_engine, transact
+from app.store.users import create_user
+from tests.app.conftest import claim_all
+
+PG_BIN = Path("/usr/lib/postgresql/15/bin")
+
+
+def _bin(name: str) -> str | None:
+    return shutil.which(name) or (str(PG_BIN / name) if (PG_BIN / name).exists() else None)
+
+
+@pytest.fixture(scope="module")
+def pg_server():
+    pytest.importorskip("psycopg")
+    initdb, pg_ctl = _bin("initdb"), _bin("pg_ctl")
+    if not (initdb and pg_ctl):
+        pytest.skip("PostgreSQL binaries not installed")
+    data = Path(tempfile.mkdtemp(prefix="preflab-pg-"))
+    as_user: list[str] = []
+    if os.geteuid() == 0:  # postgres refuses to run as root
+        shutil.chown(data, "postgres")
+        as_user = ["runuser", "-u", "postgres", "--"]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    subprocess.run(
+        [*as_user, initdb, "-D", str(data / "db"), "-A", "trust", "-U", "preflab"],
+        check=True,
+        capture_output=True,
+    )
+    opts = f"-p {port} -h 127.0.0.1 -k {data} -c fsync=off"
+    subprocess.run(
+        [*as_user, pg_ctl, "-D", str(data / "db"), "-o", opts, "-l", str(data / "log"), "-w", "start"],
+        check=True,
+        capture_output=True,
+    )
+    yield f"postgresql+psycopg://preflab@127.0.0.1:{port}/postgres"
+    subprocess.run([*as_user, pg_ctl, "-D", str(data / "db"), "-m", "immediate", "stop"], capture_output=True)
+    shutil.rmtree(data, ignore_errors=True)
+
+
+@pytest.fixture
+def pg_url(pg_server):
+    """A fresh database per test on the shared server."""
+    name = "t" + uuid.uuid4().hex[:10]
+    admin = make_engine(pg_server).execution_options(isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f"CREATE DATABASE {name}"))
+    yield pg_server.rsplit("/", 1)[0] + "/" + name
+    with admin.connect() as c:
+        c.execute(text(f"DROP DATABASE {name} WITH (FORCE)"))
+    admin.dispose()
+
+
+def test_app_labels_on_postgres(pg_url, tmp_path, auth_helpers, pair_inserter):
+    """Claim, label, repeat → 409, export → import round trip, all on Postgres."""
+    login, csrf_of = auth_helpers
+    from datetime import datetime, timezone
+
+    from sqlmodel import Session
+
+    from app.store.datasets import export_lines, import_jsonl
+
+    app = create_app(Settings(instance_path=tmp_path, secret_key="k", database_url=pg_url))
+    engine = app.extensions["preflab.engine"]
+    ids = pair_inserter(engine, 2, datetime.now(timezone.utc))
+    password = transact(engine, create_user, "ann", "annotator")
+    c = app.test_client()
+    assert login(c, type("A", (), {"name": "ann", "password": password})).status_code == 302
+    token = csrf_of(c)
+    for pid in ids:
+        assert c.get("/api/pairs/next").get_json()["pair_id"] == pid
+        r = c.post(f"/api/pairs/{pid}/label", json={"choice": "left"}, headers={"X-CSRFToken": token})
+        assert r.status_code == 201
+    assert (
+        c.post(
+            f"/api/pairs/{ids[0]}/label", json={"choice": "left"}, headers={"X-CSRFToken": token}
+        ).status_code
+        == 409
+    )
+    with Session(engine) as s:
+        text_out = "".join(export_lines(s))
+    other_url = pg_url  # re-import into the same database: idempotent, adds nothing
+    result = import_jsonl(engine, text_out.splitlines())
+    assert (result.pairs_added, result.labels_added) == (0, 0)
+    fresh = text_out.replace("run1-q", "copy-q")
+    assert import_jsonl(engine, fresh.splitlines()).labels_added == 2
+    with Session(engine) as s:
+        assert "".join(export_lines(s)).count("\n") == 4
+    assert other_url
+    engine.dispose()
+
+
+def test_barrier_claims_distinct_on_postgres(pg_url, pair_inserter):
+    """RELIABILITY 10 on Postgres: FOR UPDATE SKIP LOCKED + conditional UPDATE under a barrier."""
+    from datetime import datetime, timezone
+
+    from sqlmodel import Session
+
+    from app.store.migrations import migrate
+    from app.store.models import Annotator
+
+    engine = make_engine(pg_url)
+    migrate(engine)
+    now = datetime.now(timezone.utc)
+    pair_inserter(engine, 6, now)
+    n = 10
+    with Session(engine) as s:
+        users = [Annotator(name=f"u{i}") for i in range(n)]
+        s.add_all(users)
+        s.commit()
+        uids = [u.id for u in users]
+    got = claim_all(engine, uids, now)
+    won = [p for p in got.values() if p]
+    assert len(won) == 6 and len(set(won)) == 6
+    engine.dispose()
