@@ -16,18 +16,31 @@ from learner.config import SemiConfig
 from learner.reward_model import bt_loss
 
 
-def crop_params(
-    shape: tuple[int, ...], seg_len: int, cfg: SemiConfig, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
-    """SURF temporal crop: one length per pair, an independent start per side, all inside [0, S).
+def core_range(seg_len: int, cfg: SemiConfig, margin: int = 0) -> tuple[int, int]:
+    """Steps ``[lo, hi)`` SURF pseudo-labels from and centres its crops on.
 
-    Returns ``starts`` ``shape + (2,)`` and ``lengths`` ``shape``.
+    With a margin (segments sampled ``H + 2w`` long, SURF's way) that is the labeled window
+    ``[margin, S - margin)``; without one (``H``-long segments from elsewhere) the inner ``[w, S - w)``.
     """
-    core = max(1, seg_len - 2 * cfg.semi_crop_window)
+    w = margin or cfg.semi_crop_window
+    return (w, seg_len - w) if seg_len > 2 * w else (0, seg_len)
+
+
+def crop_params(
+    shape: tuple[int, ...], seg_len: int, cfg: SemiConfig, rng: np.random.Generator, margin: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """SURF temporal crop: length ~ U{C - c, ..., C + c} for the core's length C, start anywhere in [0, S).
+
+    Starts are drawn per side (SURF) or once per pair (``semi_crop_aligned``). Returns ``starts``
+    ``shape + (2,)`` and ``lengths`` ``shape``.
+    """
+    lo, hi = core_range(seg_len, cfg, margin)
+    core = max(1, hi - lo)
     lengths = rng.integers(core - cfg.semi_crop_range, core + cfg.semi_crop_range + 1, size=shape)
     lengths = np.clip(lengths, 1, seg_len)
-    starts = rng.integers(0, seg_len - lengths[..., None] + 1, size=(*shape, 2))  # (..., 2)
-    return starts, lengths
+    sides = 1 if cfg.semi_crop_aligned else 2
+    starts = rng.integers(0, seg_len - lengths[..., None] + 1, size=(*shape, sides))  # (..., 1 or 2)
+    return (np.repeat(starts, 2, axis=-1) if sides == 1 else starts), lengths
 
 
 def crop_mask(starts: np.ndarray, lengths: np.ndarray, seg_len: int, device: Any = "cpu") -> Tensor:
@@ -38,11 +51,18 @@ def crop_mask(starts: np.ndarray, lengths: np.ndarray, seg_len: int, device: Any
     return ((t >= s) & (t < s + ln)).float()  # (..., 2, S)
 
 
-def center_mask(seg_len: int, cfg: SemiConfig, device: Any = "cpu") -> Tensor:
-    """Step weights ``(S,)`` of the uncropped core [w, S-w) that SURF pseudo-labels from."""
-    w = cfg.semi_crop_window if seg_len > 2 * cfg.semi_crop_window else 0
+def center_mask(seg_len: int, cfg: SemiConfig, device: Any = "cpu", margin: int = 0) -> Tensor:
+    """Step weights ``(S,)`` of the uncropped core that SURF pseudo-labels from (:func:`core_range`)."""
+    lo, hi = core_range(seg_len, cfg, margin)
     m = torch.zeros(seg_len, device=device)
-    m[w : seg_len - w] = 1.0
+    m[lo:hi] = 1.0
+    return m
+
+
+def window_mask(seg_len: int, margin: int, device: Any = "cpu") -> Tensor:
+    """Step weights ``(S,)`` of the labeled window ``[margin, S - margin)``: what a label is about."""
+    m = torch.zeros(seg_len, device=device)
+    m[margin : seg_len - margin] = 1.0
     return m
 
 

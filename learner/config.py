@@ -7,6 +7,7 @@ them without importing each other (``augment`` and ``semi`` both need ``SemiConf
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field, fields, replace
 
@@ -57,12 +58,38 @@ class RewardConfig:
     """Adam learning rate: B-Pref ``reward_lr=0.0003``."""
     reward_batch_size: int = 128
     """Labeled pairs per minibatch and member: B-Pref ``train_batch_size=128``."""
+    reward_updates: int = 0
+    """Fewest minibatch updates per fit, no early stop (SURF's schedule, see ``schedule_updates``); with
+    ``reward_update_epochs`` both 0: PEBBLE's ``reward_epochs`` rule. Presets set it per env family."""
+    reward_update_epochs: float = 0.0
+    """Updates per fit also ≥ ceil(this · labels / batch): SURF ``reward_update`` (200 there)."""
     reward_epochs: int = 50
-    """Max passes over the labels per fit: B-Pref ``reward_update`` (200 default, 10-50 in its scripts)."""
+    """With ``reward_updates=0``: most passes over the labels per fit (B-Pref ``reward_update``)."""
     reward_target_accuracy: float = 0.97
-    """Stop once the epoch's train accuracy exceeds this: B-Pref ``learn_reward`` (``> 0.97``)."""
+    """With ``reward_updates=0``: stop once an epoch's train accuracy exceeds this (B-Pref ``> 0.97``)."""
     reward_leaky_slope: float = 0.01
     """Hidden activation slope: B-Pref uses ``nn.LeakyReLU()`` (PyTorch default 0.01)."""
+
+
+#: Reward-learning schedule per env family, (updates, epochs): a fit runs
+#: ``max(updates, ceil(epochs · labels / batch))`` minibatch updates (SURF: ``ceil(reward_update · labels /
+#: batch)``, no early stop). Chosen on the validation pool (pool seed 1, never the test split) from
+#: pebble's held-out accuracy against updates; the curves are in docs/benchmarks.md.
+REWARD_SCHEDULES: dict[str, tuple[int, float]] = {"dmc": (400, 100.0), "metaworld": (400, 100.0)}
+
+
+def reward_schedule(family: str) -> tuple[int, float]:
+    """(updates, epochs) of ``family``'s schedule (see :data:`REWARD_SCHEDULES`)."""
+    return REWARD_SCHEDULES[family]
+
+
+def schedule_updates(n_labels: int, cfg: RewardConfig) -> int | None:
+    """Minibatch updates of one fit on ``n_labels`` labels: ``max(reward_updates, ceil(epochs · n / batch))``;
+    None when neither is set (PEBBLE's early-stopping epochs)."""
+    if not cfg.reward_updates and not cfg.reward_update_epochs:
+        return None
+    by_epochs = math.ceil(cfg.reward_update_epochs * max(1, n_labels) / cfg.reward_batch_size)
+    return max(cfg.reward_updates, by_epochs)
 
 
 @dataclass(frozen=True)
@@ -82,19 +109,19 @@ class SemiConfig:
     semi_mu: int = 4
     """Unlabeled pairs per labeled pair in a minibatch: SURF README ``mu=4``."""
     semi_crop_window: int = 5
-    """w: pseudo-labels read steps [w, S-w); crops centre on S-2w steps: SURF ``dataaug_window=5``."""
+    """w: segments are sampled H + 2w steps and labeled on the centre H (SURF ``dataaug_window=5``)."""
     semi_crop_range: int = 5
-    """c: crop length ~ U{S-2w-c, ..., S-2w+c}: SURF ``crop_range=5``."""
+    """c: crop length ~ U{H-c, ..., H+c}, anywhere in the H + 2w steps: SURF ``crop_range=5``."""
     semi_amp_low: float = 0.995
     """Amplitude scaling s·z, z ~ U[low, high], lower end: STRAPPER §5.2."""
     semi_amp_high: float = 1.005
     """Amplitude scaling upper end: STRAPPER §5.2."""
-    semi_peer_alpha: float = 0.1
-    """α of the peer term (Eq. peerloss has 1; the paper gives no value): PrefLab default, tune it."""
+    semi_crop_aligned: bool = False
+    """One crop start for both sides of a pair instead of one per side (SURF draws them per side)."""
+    semi_peer_alpha: float = 1.0
+    """α of the peer term: Eq. peerloss has 1 (the paper's); 0 turns STRAPPER into NS-with-crops."""
     semi_iterations: int = 1
     """Teacher -> student rounds per call (ns, strapper); Algorithm 1 does one per feedback session."""
-    semi_epochs: int | None = None
-    """Exact epochs of every fit here, no accuracy stop (SURF: ``reward_update``); None: PEBBLE's rule."""
     semi_student_reinit: bool = False
     """Fresh student weights each round (Noisy Student) instead of continuing the teacher (Algorithm 1)."""
 
@@ -122,7 +149,13 @@ class LoopConfig:
     queries_per_session: int = 10
     """Pairs shown to the teacher per session (paper Table hyper)."""
     segment_length: int = 50
-    """Steps per segment (paper)."""
+    """Steps per segment a teacher judges (paper)."""
+    crop_margin: int = 5
+    """Extra steps sampled on each side of every queried and unlabeled segment (SURF: H + 2w, w =
+    ``dataaug_window`` = 5); the teacher sees the centre H, temporal crops may use the margins."""
+    query_recent_episodes: int = 100
+    """Query and unlabeled candidates come from the newest this many episodes (B-Pref keeps its last 100
+    trajectories); 0: the whole buffer."""
     query_scheme: str = "disagreement"
     """Selection after the first (uniform) session (paper: disagreement)."""
     large_batch: int = 10
@@ -181,6 +214,8 @@ def preset(name: str, env: str) -> RunConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     metaworld = ENVS[env].family == "metaworld"
+    updates, epochs = reward_schedule(ENVS[env].family)
+    reward = RewardConfig(reward_updates=updates, reward_update_epochs=epochs)
     if name == "paper":
         sac = SACConfig(
             hidden_dim=256 if metaworld else 1024, hidden_depth=3 if metaworld else 2,
@@ -191,14 +226,14 @@ def preset(name: str, env: str) -> RunConfig:
             feedback_every=5000 if metaworld else _PAPER_FEEDBACK.get(env, 20_000),
             budget=2000 if metaworld else 100, queries_per_session=25 if metaworld else 10,
         )
-        return RunConfig(loop=loop, sac=sac)
+        return RunConfig(loop=loop, sac=sac, reward=reward)
     # cpu: networks small enough for ~50 env steps/s on 2 cores, and a schedule that spends a budget
     # of 100 labels within a 50k-step run (11 sessions of 10 from step 6,000 on).
     sac = SACConfig(hidden_dim=256, hidden_depth=2, batch_size=256, lr=3e-4 if metaworld else 5e-4)
     loop = LoopConfig(
         env=env, steps=50_000, unsup_steps=5000, feedback_every=4000, budget=100, queries_per_session=10,
     )
-    return RunConfig(loop=loop, sac=sac)
+    return RunConfig(loop=loop, sac=sac, reward=reward)
 
 
 def parse_value(value: str, typ):

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.config import RunConfig
+from learner.config import RunConfig, schedule_updates
 from learner.envs import make_env
 from learner.loop_state import restore, save
 from learner.metrics import MetricsSink, NullSink
@@ -134,7 +134,7 @@ class Learner:
         batch = self.buffer.sample(self.cfg.sac.batch_size, self.rng)
         if self.uses_feedback and self.fits == 0:
             # Pre-training (and waiting for the first labels): k-NN state entropy among stored states.
-            r = self.entropy_reward(batch.next_obs, self.buffer.obs[: self.buffer.size])
+            r = self.entropy_reward(batch.obs, self.buffer.obs[: self.buffer.size])  # B-Pref: of obs
             batch = batch._replace(rewards=r)
         return self.agent.update(batch)
 
@@ -143,13 +143,14 @@ class Learner:
         lc = self.cfg.loop
         assert self.reward_model is not None
         n = min(lc.queries_per_session, lc.budget - self.labels_asked)
-        pool = self.buffer.sample_pairs(n * lc.large_batch, lc.segment_length, self.rng)
+        pool = self.buffer.sample_pairs(n * lc.large_batch, self.seg_len, self.rng, lc.query_recent_episodes)
         scheme = "uniform" if self.sessions == 0 else lc.query_scheme
+        # As SURF: candidates (with their margins) are ranked whole; the teacher sees the centre H.
         queries = pool.take(select_queries(scheme, pool, n, self.reward_model, self.rng))
         set_margin = getattr(getattr(self.teacher, "teacher", self.teacher), "set_margin", None)
         if set_margin is not None and self.recent_returns:
             set_margin(segment_margin(np.array(self.recent_returns), self.env.episode_length, lc.segment_length))
-        ids = self.teacher.submit(queries)
+        ids = self.teacher.submit(queries.window(lc.crop_margin))
         for i, qid in enumerate(ids):
             self.pending[qid] = queries.take(np.array([i]))
         self.labels_asked += n
@@ -163,7 +164,7 @@ class Learner:
             return 0
         unknown = [qid for qid, _ in answers if qid not in self.pending]
         if unknown:  # posted by a run that crashed before checkpointing them: the teacher still has them
-            fetched = self.teacher.fetch(unknown)
+            fetched = self._with_margins(self.teacher.fetch(unknown))
             self.labels_asked += len(unknown)  # they were asked all the same: they count to the budget
             for i, qid in enumerate(unknown):
                 self.pending[qid] = fetched.take(np.array([i]))
@@ -175,6 +176,19 @@ class Learner:
         self.unfitted += len(y)
         return len(y)
 
+    @property
+    def seg_len(self) -> int:
+        """Steps of a stored query or unlabeled segment: H plus a margin on each side."""
+        return self.cfg.loop.segment_length + 2 * self.cfg.loop.crop_margin
+
+    def _with_margins(self, pairs: PairBatch) -> PairBatch:
+        """Pairs a teacher hands back (its H-step view) re-cut from the buffer with their margins."""
+        m = self.cfg.loop.crop_margin
+        if m == 0 or pairs.left.obs.shape[1] == self.seg_len:
+            return pairs
+        sides = [self.buffer.segments(seg.starts - m, self.seg_len) for seg in (pairs.left, pairs.right)]
+        return PairBatch(*sides)
+
     def train_reward(self) -> dict:
         """Fit the reward ensemble on the labels so far with the configured method, then relabel."""
         lc = self.cfg.loop
@@ -182,9 +196,10 @@ class Learner:
         unlabeled = None
         if lc.method != "pebble":
             n_u = unlabeled_ratio_for(lc.budget, self.cfg.semi) * len(self.labels)
-            unlabeled = self.buffer.sample_pairs(n_u, lc.segment_length, self.rng)
-        fit = train_reward(lc.method, self.reward_model, self.labeled, self.labels, unlabeled,
-                           self.cfg.semi, self.rng)
+            unlabeled = self.buffer.sample_pairs(n_u, self.seg_len, self.rng, lc.query_recent_episodes)
+        n_labels = int((~np.isnan(self.labels)).sum())
+        fit = train_reward(lc.method, self.reward_model, self.labeled, self.labels, unlabeled, self.cfg.semi,
+                           self.rng, margin=lc.crop_margin, updates=schedule_updates(n_labels, self.cfg.reward))
         self.buffer.relabel(self.reward_model.predict)
         held = self.buffer.sample_pairs(lc.eval_pairs, lc.segment_length, self.rng)
         self.last_accuracy = self.reward_model.accuracy(held, self.oracle.label(held))

@@ -86,13 +86,23 @@ class ReplayBuffer:
             & (self.steps[last] - self.steps[starts] == length - 1)
         )
 
-    def segment_starts(self, n: int, length: int, rng: np.random.Generator) -> np.ndarray:
-        """``n`` random start slots of whole length-``length`` segments inside single episodes."""
+    def segment_starts(self, n: int, length: int, rng: np.random.Generator, recent_episodes: int = 0) -> np.ndarray:
+        """``n`` random start slots of whole length-``length`` segments inside single episodes.
+
+        ``recent_episodes`` > 0 draws only from the newest that many episodes (B-Pref keeps its last
+        100 trajectories for queries).
+        """
         if self.size < length:
             raise ValueError(f"buffer holds {self.size} steps, fewer than one segment of {length}")
+        span = self.size
+        if recent_episodes > 0:
+            newest = self.episodes[(self.ptr - 1) % self.capacity]
+            # Episodes are written in order, so the recent ones are the newest `span` slots.
+            span = int(np.count_nonzero(self.episodes[: self.size] > newest - recent_episodes))
         out = np.empty(0, np.int64)
         for _ in range(100):  # rejection sampling; almost every start is valid once episodes are long
-            cand = rng.integers(0, self.size, size=2 * (n - len(out)) + 8)
+            back = rng.integers(1, span + 1, size=2 * (n - len(out)) + 8)
+            cand = (self.ptr - back) % self.capacity if span < self.size else back - 1
             out = np.concatenate([out, cand[self._valid_starts(cand, length)]])[:n]
             if len(out) == n:
                 return out
@@ -106,11 +116,11 @@ class ReplayBuffer:
             starts=starts.astype(np.int64), states=self.states[idx], successes=self.successes[idx],
         )
 
-    def sample_pairs(self, n: int, length: int, rng: np.random.Generator) -> PairBatch:
-        """``n`` pairs of independently drawn segments."""
+    def sample_pairs(self, n: int, length: int, rng: np.random.Generator, recent_episodes: int = 0) -> PairBatch:
+        """``n`` pairs of independently drawn segments (from the newest ``recent_episodes`` if > 0)."""
         return PairBatch(
-            self.segments(self.segment_starts(n, length, rng), length),
-            self.segments(self.segment_starts(n, length, rng), length),
+            self.segments(self.segment_starts(n, length, rng, recent_episodes), length),
+            self.segments(self.segment_starts(n, length, rng, recent_episodes), length),
         )
 
     def relabel(self, reward_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], batch_size: int = 16384):

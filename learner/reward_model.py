@@ -123,13 +123,17 @@ class RewardEnsemble:
         return out
 
     @torch.inference_mode()
-    def member_probs(self, pairs: PairBatch | Tensor, mask: Tensor | None = None) -> np.ndarray:
-        """``P[left ≻ right]`` of every member, ``(E, N)``, for a PairBatch or a ``(N, 2, H, D)`` tensor."""
-        seg = pairs if isinstance(pairs, Tensor) else pair_tensor(pairs, self.device)
+    def member_probs(self, pairs: PairBatch | Tensor | Any, mask: Tensor | None = None) -> np.ndarray:
+        """``P[left ≻ right]`` of every member, ``(E, N)``, for a PairBatch or a ``(N, 2, H, D)`` tensor.
+
+        ``mask`` weights steps: ``(N, 2, H)`` per pair, or ``(H,)`` for all (a label window).
+        """
+        seg = pair_tensor(pairs, self.device) if isinstance(pairs, PairBatch) else pairs  # a tensor or PairSet
         n, h = seg.shape[0], seg.shape[2]
         step = max(1, _CHUNK_ROWS // (2 * h))
+        per_pair = mask is not None and mask.dim() >= 3  # (N, 2, H) masks follow the chunks; (H,) ones broadcast
         out = [
-            torch.sigmoid(self.pair_logits(seg[i : i + step], None if mask is None else mask[i : i + step]))
+            torch.sigmoid(self.pair_logits(seg[i : i + step], mask[i : i + step] if per_pair else mask))
             for i in range(0, n, step)
         ]
         return torch.cat(out, dim=1).cpu().numpy() if out else np.zeros((self.ensemble_size, 0), np.float32)
@@ -166,8 +170,15 @@ class RewardEnsemble:
         step_weights: StepWeights | None = None,
         epochs: int | None = None,
         target_accuracy: float | None = None,
+        updates: int | None = None,
+        window: Tensor | None = None,
+        on_update: Callable[[int], None] | None = None,
     ) -> dict[str, float]:
         """Train each member on its own shuffled order of the labels (NaN dropped), as PEBBLE.
+
+        Two schedules: ``updates`` minibatch updates exactly (SURF's, no early stop), or else
+        PEBBLE's: up to ``epochs`` passes, stopping once an epoch's running train accuracy exceeds
+        ``target_accuracy``.
 
         Args:
             extra_loss: adds a loss term per minibatch (semi.py's unlabeled losses).
@@ -175,13 +186,19 @@ class RewardEnsemble:
             epochs: most passes over the labels (default ``reward_epochs``).
             target_accuracy: stop once an epoch's train accuracy exceeds it (default
                 ``reward_target_accuracy``; ``math.inf`` never stops early).
+            updates: run exactly this many minibatch updates (then ``epochs`` and the target are unused).
+            window: ``(H,)`` 0/1 steps the labels are about (SURF's centre); the final train accuracy
+                is measured on it, uncropped. None: every step.
+            on_update: called with the update count after every update (learning curves).
 
         Returns:
-            ``loss`` and ``train_accuracy`` of the last epoch, ``epochs`` run.
+            ``loss`` (mean of the last epoch's minibatches), ``train_accuracy`` (the ensemble mean's
+            accuracy on the hard labels after the last update, on ``window``), ``updates`` and
+            ``epochs`` run.
         """
         y = np.asarray(y, dtype=np.float32)
         keep = np.flatnonzero(~np.isnan(y))
-        metrics = {"loss": math.nan, "train_accuracy": math.nan, "epochs": 0}
+        metrics = {"loss": math.nan, "train_accuracy": math.nan, "epochs": 0, "updates": 0}
         if len(keep) == 0:
             return metrics
         seg = pair_tensor(pairs.take(keep), self.device)  # (N, 2, H, D)
@@ -189,12 +206,15 @@ class RewardEnsemble:
         n, h = seg.shape[0], seg.shape[2]
         e, bs = self.ensemble_size, self.cfg.reward_batch_size
         target = self.cfg.reward_target_accuracy if target_accuracy is None else target_accuracy
-        step = 0
-        for epoch in range(epochs if epochs is not None else self.cfg.reward_epochs):
+        max_epochs = math.inf if updates is not None else (epochs if epochs is not None else self.cfg.reward_epochs)
+        step, epoch = 0, 0
+        while epoch < max_epochs and (updates is None or step < updates):
             # B-Pref: each member walks its own permutation of the labels every epoch.
             perm = torch.as_tensor(np.stack([rng.permutation(n) for _ in range(e)]), device=self.device)
             loss_sum, correct, hard_total, batches = 0.0, 0, 0, 0
             for start in range(0, n, bs):
+                if updates is not None and step >= updates:
+                    break
                 idx = perm[:, start : start + bs]  # (E, b)
                 yb = yt[idx]  # (E, b)
                 mask = None if step_weights is None else step_weights(e, idx.shape[1], h)
@@ -213,10 +233,19 @@ class RewardEnsemble:
                 loss_sum += float(loss.detach()) / e
                 batches += 1
                 step += 1
+                if on_update is not None:
+                    on_update(step)
+            epoch += 1
             acc = correct / hard_total if hard_total else math.nan
-            metrics = {"loss": loss_sum / batches, "train_accuracy": acc, "epochs": epoch + 1}
-            if acc > target:
+            metrics = {"loss": loss_sum / max(1, batches), "train_accuracy": acc, "epochs": epoch, "updates": step}
+            if updates is None and acc > target:
                 break
+        if updates is not None:
+            # The labels' own accuracy after the last update, on the judged window and uncropped.
+            hard = (yt == 0.0) | (yt == 1.0)
+            if bool(hard.any()):
+                p = torch.as_tensor(self.member_probs(seg[hard], window)).mean(0)  # (n_hard,)
+                metrics["train_accuracy"] = float(((p > 0.5) == (yt[hard].cpu() > 0.5)).float().mean())
         return metrics
 
     # ----- copies and checkpoints -----

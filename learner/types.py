@@ -47,6 +47,18 @@ class SegmentBatch(NamedTuple):
         """Rows ``idx`` of every field."""
         return SegmentBatch(*(None if f is None else f[idx] for f in self))
 
+    def window(self, margin: int) -> SegmentBatch:
+        """Steps ``[margin, H - margin)`` of every segment: the part a teacher judges (SURF's centre)."""
+        if margin == 0:
+            return self
+        h = self.obs.shape[1]
+        if not 0 <= 2 * margin < h:
+            raise ValueError(f"margin {margin} leaves nothing of {h}-step segments")
+        cut = slice(margin, h - margin)
+        return SegmentBatch(self.obs[:, cut], self.actions[:, cut], self.true_rewards[:, cut], self.starts + margin,
+                            None if self.states is None else self.states[:, cut],
+                            None if self.successes is None else self.successes[:, cut])  # fmt: skip
+
 
 class PairBatch(NamedTuple):
     """N pairs (left[i], right[i]) shown to a teacher."""
@@ -60,6 +72,10 @@ class PairBatch(NamedTuple):
     def take(self, idx: np.ndarray) -> PairBatch:
         """Pairs ``idx``."""
         return PairBatch(self.left.take(idx), self.right.take(idx))
+
+    def window(self, margin: int) -> PairBatch:
+        """Both sides cut to steps ``[margin, H - margin)`` (see :meth:`SegmentBatch.window`)."""
+        return PairBatch(self.left.window(margin), self.right.window(margin))
 
 
 def concat_pairs(batches: list[PairBatch]) -> PairBatch:

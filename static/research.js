@@ -141,15 +141,26 @@ async function refresh() {
     const pseudo = await api("GET", `/api/runs/${encodeURIComponent(selected)}/pseudo`);
     const round = pseudo.status === 200 && pseudo.data.length ? pseudo.data[pseudo.data.length - 1] : null;
     barChart($("plot-pseudo"), round ? round.histogram.edges : [], round ? round.histogram.counts : [], round ? round.threshold : 1);
+    const right = round && round.accuracy !== null ? `, ${(100 * round.accuracy).toFixed(1)} % of them right` : "";
     $("pseudo-caption").textContent = round
-      ? `Round ${round.round}: ${round.n_passed} of ${round.n_candidates} pass confidence ≥ ${round.threshold}`
+      ? `Round ${round.round} (${round.labels_used} labels): ${round.n_passed} of ${round.n_candidates} unlabeled pairs kept at confidence ≥ ${round.threshold}${right}`
       : "Teacher confidence (no round yet)";
+    showPseudoRounds(pseudo.status === 200 ? pseudo.data : []);
   }
   const agr = await api("GET", "/api/agreement" + (selected ? `?run=${encodeURIComponent(selected)}` : ""));
   if (agr.status === 200) showAgreement(agr.data);
 }
 
 const pct = (x) => (x === null ? "—" : `${Math.round(x * 100)} %`);
+
+function showPseudoRounds(rounds) {
+  $("pseudo-rounds").tBodies[0].replaceChildren(...rounds.slice().reverse().map((r) => {
+    const tr = document.createElement("tr");
+    tr.append(cell(r.round), cell(r.env_step === null ? "—" : r.env_step), cell(r.labels_used === null ? "—" : r.labels_used),
+      cell(r.n_candidates), cell(r.n_passed), cell(pct(r.accuracy)));
+    return tr;
+  }));
+}
 
 function showAgreement(a) {
   $("agreement-summary").textContent = `${a.pairs_with_several_labels} pairs labeled by several people; ` +

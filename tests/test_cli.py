@@ -10,7 +10,8 @@ from app.cli import cli
 
 TINY = ["--set", "seed_steps=50", "--set", "unsup_steps=50", "--set", "feedback_every=100",
         "--set", "segment_length=10", "--set", "hidden_dim=16", "--set", "batch_size=16",
-        "--set", "reward_hidden_dim=16", "--set", "reward_epochs=2", "--set", "eval_pairs=16"]
+        "--set", "reward_hidden_dim=16", "--set", "reward_updates=10",
+        "--set", "reward_update_epochs=0", "--set", "eval_pairs=16"]
 
 
 def test_bench_loop_writes_metrics_summary_and_curves(tmp_path):

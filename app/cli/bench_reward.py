@@ -22,7 +22,7 @@ def _int_list(value: str, name: str) -> list[int]:
 
 
 def _apply_sets(cfg, overrides):
-    """``KEY=VALUE`` onto the bench config, or onto its SemiConfig for ``semi_*``/``unlabeled_ratio``."""
+    """``KEY=VALUE`` onto the bench config, its RewardConfig (``reward_*``) or its SemiConfig (``semi_*``, ...)."""
     import typing
     from dataclasses import fields, replace
 
@@ -30,14 +30,14 @@ def _apply_sets(cfg, overrides):
 
     for item in overrides:
         key, sep, value = item.partition("=")
-        for target in ("semi", None):
-            obj = cfg.semi if target else cfg
-            if sep and key in {f.name for f in fields(obj)}:
+        for target in ("semi", "reward", None):
+            obj = getattr(cfg, target) if target else cfg
+            if sep and key in {f.name for f in fields(obj)} and key not in ("semi", "reward", "pool"):
                 try:
                     new = replace(obj, **{key: parse_value(value, typing.get_type_hints(type(obj))[key])})
                 except (TypeError, ValueError) as exc:
                     raise click.BadParameter(f"{item}: {exc}", param_hint="--set") from None
-                cfg = replace(cfg, semi=new) if target else new
+                cfg = replace(cfg, **{target: new}) if target else new
                 break
         else:
             raise click.BadParameter(f"unknown field in {item!r} (expected KEY=VALUE)", param_hint="--set")
@@ -47,9 +47,9 @@ def _apply_sets(cfg, overrides):
 @click.command("reward")
 @click.option("--env", "env", type=click.Choice(ENV_NAMES), default=None,
               help="Env whose cached segment pool is used (built on first use). Required without --pool.")
-@click.option("--labels", default="50,100,200,500", show_default=True, help="Comma-separated label budgets.")
+@click.option("--labels", default="50,100,200,500,1000", show_default=True, help="Comma-separated label budgets.")
 @click.option("--methods", default=_DEFAULT_METHODS, show_default=True, help="Comma-separated methods.")
-@click.option("--seeds", default="0,1,2", show_default=True, help="Comma-separated seeds.")
+@click.option("--seeds", default="0,1,2,3,4,5,6,7,8,9", show_default=True, help="Comma-separated paired seeds.")
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="Folder for the outputs.")
 @click.option("--pool", "pool_file", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Pairs with true_rewards in the JSONL contract (.jsonl or .jsonl.gz) instead of the pool.")
@@ -58,17 +58,23 @@ def _apply_sets(cfg, overrides):
 @click.option("--quick", is_flag=True, help="Tiny networks, few updates, tiny pool: seconds, for tests.")
 @click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None,
               help="Pool cache folder (default ~/.cache/preflab/pools).")
-@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads (default 2, quick 1).")
+@click.option("--jobs", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Worker processes, one torch thread each (0: one per core; 1: in this process).")
+@click.option("--preset", "size", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True,
+              help="Reward nets: cpu (3 × 64×2, batch 64, μ 2) or paper (3 × 256×3, batch 128, μ 4).")
+@click.option("--validation", is_flag=True,
+              help="Run on the validation pool (pool seed 1), where schedules and thresholds are chosen.")
 @click.option("--time-costs", is_flag=True, help="Also time reward learning at the paper's sizes (3 × 256×3).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="Override a BenchConfig or SemiConfig field, e.g. semi_threshold=0.95.")
-def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, cache_dir, threads, time_costs,
-                   overrides) -> None:
+              help="Override a BenchConfig, RewardConfig or SemiConfig field, e.g. semi_threshold=0.95.")
+def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, cache_dir, jobs, size, validation,
+                   time_costs, overrides) -> None:
     """Train every method at every label budget and seed; write results.csv, table.md, accuracy.png."""
     from dataclasses import replace
 
     from learner.bench.pairs_jsonl import PairFileError
-    from learner.bench.reward import BenchConfig, quick_config, run_benchmark, time_reward_learning
+    from learner.bench.reward import BenchConfig, paper_config, quick_config, run_benchmark, time_reward_learning
+    from learner.bench.runner import make_runner
     from learner.semi import METHODS
     from learner.teachers import make_teacher
 
@@ -84,20 +90,20 @@ def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, 
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--teacher") from None
     budgets = _int_list(labels, "--labels")
-    cfg = quick_config() if quick else BenchConfig()
-    if threads:
-        cfg = replace(cfg, threads=threads)
+    cfg = quick_config() if quick else paper_config() if size == "paper" else BenchConfig()
+    if validation:
+        cfg = replace(cfg, pool_seed=1)
     cfg = _apply_sets(cfg, overrides)
     try:
         rows = run_benchmark(env, budgets, names, _int_list(seeds, "--seeds"), out, cfg, pool_file=pool_file,
-                             teacher=teacher, cache_dir=cache_dir)  # fmt: skip
+                             teacher=teacher, cache_dir=cache_dir, runner=make_runner(jobs))  # fmt: skip
     except PairFileError as exc:
         raise click.ClickException(str(exc)) from None
-    except ValueError as exc:
+    except (ValueError, RuntimeError) as exc:
         raise click.ClickException(str(exc)) from None
-    click.echo(f"{len(rows)} fits -> {out}/results.csv, {out}/table.md, {out}/accuracy.png")
+    click.echo(f"{len(rows)} fits -> {out}/results.csv, {out}/table.md, {out}/accuracy.png, {out}/updates.png")
     if time_costs:
-        costs = time_reward_learning(threads=cfg.threads)
+        costs = time_reward_learning(threads=2)
         with open(f"{out}/timings.json", "w") as f:
             json.dump(costs, f, indent=2)
         click.echo(json.dumps(costs))

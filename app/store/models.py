@@ -146,7 +146,7 @@ class Metric(SQLModel, table=True):
 
 
 class PseudoLabelRound(SQLModel, table=True):
-    """A STRAPPER pseudo-labeling round: teacher confidences and how many passed the threshold."""
+    """A pseudo-labeling round: confidences, how many distinct unlabeled pairs were kept, how many were right."""
 
     __tablename__ = "pseudo_label_rounds"
     __table_args__ = (UniqueConstraint("run_id", "round", name="uq_pseudo_rounds_run_round"),)
@@ -159,6 +159,10 @@ class PseudoLabelRound(SQLModel, table=True):
     threshold: float
     histogram: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
     """``{"edges": [...], "counts": [...]}`` of teacher confidence max(p, 1-p)."""
+    accuracy: float | None = None
+    """Share of the kept pseudo-labels that agree with the simulator's true reward (never shown to annotators)."""
+    env_step: int | None = None
+    labels_used: int | None = None
     created_at: datetime = Field(default_factory=utcnow)
 
 

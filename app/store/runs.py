@@ -144,6 +144,9 @@ def pseudo_rounds(s: Session, run_id: str, last: int = 20) -> list[dict]:
             "n_passed": r.n_passed,
             "threshold": r.threshold,
             "histogram": r.histogram,
+            "accuracy": r.accuracy,
+            "env_step": r.env_step,
+            "labels_used": r.labels_used,
         }
         for r in reversed(rows)
     ]

@@ -5,7 +5,8 @@ Records (``learner.metrics.MetricsSink``) and what each writes, in one short tra
 - ``episode``  -> a ``Metric`` row (return, success, labels used, reward accuracy); ``Run.env_steps``,
   ``Run.labels_used``.
 - ``feedback`` -> a ``Metric`` row (reward accuracy at that label count); with ``confidence_hist`` a
-  ``PseudoLabelRound`` (candidates, how many passed τ, the histogram); the run's counters.
+  ``PseudoLabelRound`` (candidates, distinct pairs kept at τ, their accuracy against the true reward,
+  the histogram); the run's counters.
 - ``waiting``  -> ``Run.waiting_labels`` = ``outstanding`` (the research page's "waiting for N labels").
 
 Any record carrying ``outstanding`` updates ``waiting_labels``. Values are plain numbers: NaN becomes
@@ -99,6 +100,9 @@ class SQLSink:
                         "edges": [float(e) for e in rec.get("confidence_bins") or []],
                         "counts": [int(c) for c in rec["confidence_hist"]],
                     },
+                    accuracy=_num(rec.get("pseudo_label_accuracy")),
+                    env_step=step,
+                    labels_used=int(rec.get("labels_used", 0) or 0),
                     created_at=now,
                 )
             )

@@ -12,7 +12,9 @@ from click.testing import CliRunner
 from app.cli.bench_reward import reward_command
 from learner.bench.pairs_jsonl import PairFileError, read_pairs, write_pairs
 from learner.bench.pool import PoolConfig, build_pool, cache_path, get_pool, load_pool
-from learner.bench.reward import COLUMNS, _pairs, file_split, pool_split, quick_config
+from learner.bench.report import COLUMNS
+from learner.bench.reward import quick_config
+from learner.bench.split import file_split, near_duplicates, pairs_of, pool_split
 
 ENV = "button-press"  # scripted policy, no SAC run: the fastest pool to build
 QUICK = quick_config()
@@ -30,28 +32,37 @@ def pool(cache):
     return built
 
 
+def _split(pool, n_lab, n_unl, seed):
+    return pool_split(pool, n_lab, n_unl, seed, QUICK.test_fraction, QUICK.eval_pairs, QUICK.trap_fraction)
+
+
 def _rows(path):
     with open(path) as f:
         return list(csv.DictReader(f))
 
 
 def test_trap_twins_share_their_prefix_and_differ_in_the_tail(pool):
-    h, k = QUICK.pool.segment_length, QUICK.pool.trap_tail
+    h, k, m = QUICK.pool.segment_length, QUICK.pool.trap_tail, QUICK.pool.margin
+    assert pool.obs.shape[1] == h + 2 * m and pool.margin == m  # SURF: H + 2w steps, labeled on the centre H
     assert len(pool.trap_pairs) == QUICK.pool.trap_twins
+    label = slice(m, m + h)
     for o, t in pool.trap_pairs:
-        assert np.array_equal(pool.obs[o, : h - k], pool.obs[t, : h - k])
-        assert np.array_equal(pool.actions[o, : h - k], pool.actions[t, : h - k])
-        assert np.array_equal(pool.rewards[o, : h - k], pool.rewards[t, : h - k])
-        assert not np.array_equal(pool.actions[o, h - k :], pool.actions[t, h - k :])
-        assert np.abs(pool.obs[o, -1] - pool.obs[t, -1]).max() > 1e-3
-        # Button-press: the original presses the button in its tail, the twin misses it ...
-        assert pool.successes[o].any() and not pool.successes[t].any()
-        # ... and (trap_require_agreement) the dense return agrees with success.
-        assert pool.rewards[o].sum() > pool.rewards[t].sum()
+        b = m + h - k  # the branch point: the last k labeled steps differ
+        assert np.array_equal(pool.obs[o, :b], pool.obs[t, :b])
+        assert np.array_equal(pool.actions[o, :b], pool.actions[t, :b])
+        assert np.array_equal(pool.rewards[o, :b], pool.rewards[t, :b])
+        assert not np.array_equal(pool.actions[o, b : m + h], pool.actions[t, b : m + h])
+        assert np.abs(pool.obs[o, m + h - 1] - pool.obs[t, m + h - 1]).max() > 1e-3
+        # Button-press: the original presses the button inside its labeled window, the twin misses it ...
+        assert pool.successes[o, label].any() and not pool.successes[t, label].any()
+        # ... and (trap_require_agreement) the dense return over the window agrees with success.
+        assert pool.rewards[o, label].sum() > pool.rewards[t, label].sum()
         assert pool.group[o] == pool.group[t]
     checks = pool.meta["trap_checks"]
     assert checks["success_differs"] >= len(pool.trap_pairs)
     assert 0 < checks["return_agrees_with_success"] <= checks["success_differs"]
+    # Twins are spread over the goal seeds (the split's groups), so every held-out goal holds some.
+    assert set(pool.group[pool.trap_pairs[:, 0]]) == set(range(QUICK.pool.env_seeds))
 
 
 def test_pool_holds_a_spread_of_behaviours(pool):
@@ -82,9 +93,9 @@ def test_pool_is_deterministic_and_cached(pool, cache, tmp_path):
 
 
 def test_pool_splits_are_disjoint(pool):
-    s = pool_split(pool, 20, 60, seed=3, cfg=QUICK)
+    s = _split(pool, 20, 60, seed=3)
     idx = s.index
-    assert len(s.labeled) == 20 and len(s.unlabeled) == 60
+    assert len(s.labeled) == 20 and len(s.unlabeled) == 60 and s.margin == pool.margin
     key = lambda ij: {(min(a, b), max(a, b)) for a, b in ij}  # noqa: E731
     assert not key(idx["labeled"]) & key(idx["unlabeled"])
     assert len(key(idx["labeled"])) == 20 and len(key(idx["unlabeled"])) == 60
@@ -92,14 +103,34 @@ def test_pool_splits_are_disjoint(pool):
     assert not train & test
     assert set(idx["labeled"].ravel()) <= train and set(idx["unlabeled"].ravel()) <= train
     assert set(idx["test"].ravel()) <= test
-    assert not set(pool.group[list(train)]) & set(pool.group[list(test)])  # episodes stay whole
-    assert s.test_trap.sum() == sum(o in test for o, _ in pool.trap_pairs)
+    # Meta-World's groups are goal seeds: no button position is on both sides.
+    assert not set(pool.group[list(train)]) & set(pool.group[list(test)])
+    assert s.test_trap.sum() == s.info["test_traps"] == sum(o in test for o, _ in pool.trap_pairs)
     # Trap twins appear among the labeled pairs at trap_fraction (rounded).
     traps = key(pool.trap_pairs)
     assert len(key(idx["labeled"]) & traps) == round(QUICK.trap_fraction * 20)
     # The same seed gives the same split; another seed another.
-    assert np.array_equal(pool_split(pool, 20, 60, 3, QUICK).index["labeled"], idx["labeled"])
-    assert not np.array_equal(pool_split(pool, 20, 60, 4, QUICK).index["test"], idx["test"])
+    assert np.array_equal(_split(pool, 20, 60, 3).index["labeled"], idx["labeled"])
+    assert not np.array_equal(_split(pool, 20, 60, 4).index["test"], idx["test"])
+    with pytest.raises(ValueError, match="only .* distinct pairs"):
+        _split(pool, 10**6, 0, 3)
+
+
+def test_held_out_near_duplicates_of_training_segments_are_dropped(pool):
+    s = _split(pool, 10, 0, seed=3)
+    train, test = s.index["train_segments"], s.index["test_segments"]
+    assert s.info["near_duplicates_dropped"] == 0
+    # Plant copies of training segments (a hair of noise) among the held-out ones.
+    obs, act = pool.obs.copy(), pool.actions.copy()
+    planted = test[:3]
+    obs[planted] = obs[train[:3]] + 1e-4
+    act[planted] = act[train[:3]]
+    dup_pool = type(pool)(**{**pool._asdict(), "obs": obs, "actions": act})  # (_replace trips over __len__)
+    assert near_duplicates(dup_pool, planted, train).all()
+    assert not near_duplicates(dup_pool, test[3:6], train).any()
+    again = _split(dup_pool, 10, 0, seed=3)
+    assert again.info["near_duplicates_dropped"] == 3
+    assert not set(planted) & set(again.index["test"].ravel())
 
 
 def test_quick_benchmark_end_to_end(pool, cache, tmp_path):
@@ -118,23 +149,34 @@ def test_quick_benchmark_end_to_end(pool, cache, tmp_path):
         assert -1.0 <= float(r["spearman"]) <= 1.0
         assert int(r["unlabeled"]) == 10 * int(r["labels"])
         assert int(r["test_traps"]) > 0
+        if r["method"] == "strapper":  # teacher + student, each the whole schedule
+            assert int(r["updates"]) == 2 * QUICK.reward.reward_updates
+        else:
+            assert int(r["updates"]) == QUICK.reward.reward_updates
+        if r["method"] != "pebble" and int(r["pseudo_labels"]):
+            assert 0.0 <= float(r["pseudo_label_accuracy"]) <= 1.0
     table = (out / "table.md").read_text()
     assert "| strapper |" in table and "Accuracy on trap twins" in table and "20 labels" in table
-    assert (out / "accuracy.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "vs pebble at equal updates" in table and "vs pebble at equal wall clock" in table
+    curve = _rows(out / "curve.csv")
+    assert {float(c["factor"]) for c in curve} == set(QUICK.curve)
+    assert len(curve) == len(QUICK.curve) * 2 * 2  # pebble: every multiple, budget and seed
+    for name in ("accuracy.png", "updates.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(out.glob(".*.tmp"))
 
 
 def test_bench_reward_on_a_jsonl_file(pool, tmp_path):
     rng = np.random.default_rng(0)
     ij = np.concatenate([rng.integers(0, len(pool), (80, 2)), pool.trap_pairs])
-    pairs = _pairs(pool, ij)
+    pairs = pairs_of(pool, ij)
     trap = np.arange(len(ij)) >= 80
     path = tmp_path / "pairs.jsonl.gz"
     write_pairs(path, pairs, trap, env=ENV)
     back, back_trap, env = read_pairs(path)
     assert env == ENV and np.array_equal(back_trap, trap)
     assert np.allclose(back.left.obs, pairs.left.obs) and np.allclose(back.right.true_rewards, pairs.right.true_rewards)
-    s = file_split(back, back_trap, 10, 30, seed=0, cfg=QUICK)
+    s = file_split(back, back_trap, 10, 30, seed=0, test_fraction=QUICK.test_fraction)
     sets = [set(s.index[k]) for k in ("labeled", "unlabeled", "test")]
     assert not (sets[0] & sets[1] or sets[0] & sets[2] or sets[1] & sets[2])
     out = tmp_path / "out"
@@ -149,7 +191,7 @@ def test_bench_reward_on_a_jsonl_file(pool, tmp_path):
 
 def test_bad_jsonl_line_is_reported_with_its_number(pool, tmp_path):
     good = tmp_path / "good.jsonl"
-    write_pairs(good, pool_split(pool, 3, 0, 0, QUICK).labeled, env=ENV)
+    write_pairs(good, _split(pool, 3, 0, 0).labeled, env=ENV)
     lines = good.read_text().splitlines()
     rec = json.loads(lines[1])
     del rec["right"]["true_rewards"]
@@ -185,8 +227,21 @@ def test_walker_twins_branch_from_a_sac_rollout():
     cfg = PoolConfig(episode_steps=100, episodes_per_behaviour=1, noise_levels=(0.0,), sac_steps=1100,
                      sac_checkpoints=2, trap_twins=3, trap_min_gap=0.0)  # fmt: skip
     p = build_pool("walker_walk", 0, cfg)
-    h, k = cfg.segment_length, cfg.trap_tail
+    b = cfg.margin + cfg.segment_length - cfg.trap_tail
     assert {"sac@1000+noise0", "sac@1100+noise0", "random"} <= set(p.source_names)
+    assert p.obs.shape[1] == cfg.seg_len
     for o, t in p.trap_pairs:
-        assert np.array_equal(p.obs[o, : h - k], p.obs[t, : h - k])
-        assert not np.array_equal(p.obs[o, h - k + 1 :], p.obs[t, h - k + 1 :])
+        assert np.array_equal(p.obs[o, :b], p.obs[t, :b])
+        assert not np.array_equal(p.obs[o, b + 1 :], p.obs[t, b + 1 :])
+
+
+def test_same_seeds_same_results_whichever_runner(pool, cache, tmp_path):
+    from learner.bench.reward import run_benchmark
+    from learner.bench.runner import LocalPool, Serial
+
+    outs = []
+    for name, runner in (("serial", Serial()), ("pool", LocalPool(workers=2))):
+        rows = run_benchmark(ENV, [10], ["pebble", "strapper"], [0, 1], tmp_path / name, QUICK, cache_dir=cache,
+                             show_progress=False, runner=runner)  # fmt: skip
+        outs.append(sorted((r["method"], r["seed"], r["accuracy"], r["pseudo_labels"], r["spearman"]) for r in rows))
+    assert outs[0] == outs[1] and len(outs[0]) == 4

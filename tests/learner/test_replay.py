@@ -77,3 +77,18 @@ def test_nbytes_estimate_matches_allocation():
     est = ReplayBuffer.nbytes_for(1000, 24, 6, 19)
     real = ReplayBuffer(1000, 24, 6, 19).nbytes
     assert abs(est - real) / real < 0.05
+
+
+def test_recent_episodes_restrict_segment_starts():
+    buf = ReplayBuffer(1000, 3, 2, state_dim=1)
+    _fill(buf, 600, episode_len=60)  # episodes 0..9
+    starts = buf.segment_starts(300, 20, np.random.default_rng(0), recent_episodes=3)
+    assert set(np.unique(buf.episodes[starts])) == {7, 8, 9}
+    everywhere = buf.segment_starts(300, 20, np.random.default_rng(0))
+    assert len(np.unique(buf.episodes[everywhere])) == 10
+    # Across the ring's wrap point too: 1,000 slots, 1,500 steps written, episodes 15..24 held.
+    wrap = ReplayBuffer(1000, 3, 2, state_dim=1)
+    _fill(wrap, 1500, episode_len=60)
+    starts = wrap.segment_starts(300, 20, np.random.default_rng(1), recent_episodes=2)
+    assert set(np.unique(wrap.episodes[starts])) == {23, 24}
+    np.testing.assert_array_equal(np.diff(wrap.segments(starts, 20).true_rewards, axis=1), 1.0)

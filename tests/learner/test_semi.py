@@ -9,6 +9,7 @@ import torch
 from synthetic import make_pairs, oracle_labels
 
 import learner.augment as augment
+import learner.self_training as self_training
 import learner.semi as semi
 from learner.config import RewardConfig, SemiConfig
 from learner.reward_model import RewardEnsemble, pair_tensor
@@ -18,15 +19,17 @@ from learner.semi import (
     center_mask,
     crop_mask,
     crop_params,
+    pair_truth,
     peer_extra_loss,
     peer_loss,
     pseudo_targets,
     train_reward,
     unlabeled_ratio_for,
 )
+from learner.types import PairBatch, SegmentBatch
 
 RCFG = RewardConfig(reward_hidden_dim=16, reward_hidden_depth=2, reward_batch_size=32, reward_lr=3e-3, reward_epochs=3)
-SCFG = SemiConfig(semi_crop_window=2, semi_crop_range=2, semi_mu=2, semi_threshold=0.9, semi_epochs=2)
+SCFG = SemiConfig(semi_crop_window=2, semi_crop_range=2, semi_mu=2, semi_threshold=0.9)
 
 
 def _ell(logit, y):
@@ -155,7 +158,7 @@ def test_self_training_keeps_only_confident_pseudo_labels(monkeypatch):
     fake = np.array([0.999, 0.5, 0.001, 0.9, 0.995, 0.7], np.float32)
     seen = []
 
-    def fake_label(teacher, useg, cfg, rng, augment):
+    def fake_label(teacher, useg, cfg, rng, augment_views, margin=0):
         return fake, np.maximum(fake, 1 - fake)
 
     orig = semi.bt_loss
@@ -164,7 +167,7 @@ def test_self_training_keeps_only_confident_pseudo_labels(monkeypatch):
         seen.append(y.detach().clone())
         return orig(logits, y, reduction)
 
-    monkeypatch.setattr(semi, "pseudo_label", fake_label)
+    monkeypatch.setattr(self_training, "pseudo_label", fake_label)
     monkeypatch.setattr(semi, "bt_loss", spy_bt)
     monkeypatch.setattr(augment, "bt_loss", spy_bt)  # the unlabeled term is computed in learner.augment
     m = train_reward("strapper", model, lab, y, unl, replace(SCFG, semi_threshold=0.99), np.random.default_rng(0))
@@ -176,13 +179,13 @@ def test_self_training_keeps_only_confident_pseudo_labels(monkeypatch):
 
 def test_teacher_to_student_handover(monkeypatch):
     calls = []
-    real = semi.pseudo_label
+    real = self_training.pseudo_label
 
-    def spy(teacher, useg, cfg, rng, augment):
-        calls.append((id(teacher), semi._checksum(teacher), augment))
-        return real(teacher, useg, cfg, rng, augment)
+    def spy(teacher, useg, cfg, rng, augment_views, margin=0):
+        calls.append((id(teacher), semi.checksum(teacher), augment_views))
+        return real(teacher, useg, cfg, rng, augment_views, margin)
 
-    monkeypatch.setattr(semi, "pseudo_label", spy)
+    monkeypatch.setattr(self_training, "pseudo_label", spy)
     for reinit in (False, True):
         calls.clear()
         model, lab, y, unl = _problem()
@@ -194,14 +197,15 @@ def test_teacher_to_student_handover(monkeypatch):
             assert calls[k + 1][1] == pytest.approx(rounds[k]["student_checksum"])  # teacher k+1 = student k
             assert rounds[k]["student_checksum"] != pytest.approx(rounds[k]["teacher_checksum"])
             assert (calls[k + 1][0] != calls[k][0]) == reinit
-        assert semi._checksum(model) == pytest.approx(rounds[-1]["student_checksum"])  # caller gets the last student
+        assert semi.checksum(model) == pytest.approx(rounds[-1]["student_checksum"])  # caller gets the last student
 
 
 def test_noisy_student_teacher_sees_clean_pairs(monkeypatch):
     flags = []
-    real = semi.pseudo_label
+    real = self_training.pseudo_label
     monkeypatch.setattr(
-        semi, "pseudo_label", lambda t, u, c, r, augment: flags.append(augment) or real(t, u, c, r, augment)
+        self_training, "pseudo_label", lambda t, u, c, r, augment_views, margin=0: flags.append(augment_views)
+        or real(t, u, c, r, augment_views, margin),
     )
     model, lab, y, unl = _problem()
     train_reward("ns", model, lab, y, unl, SCFG, np.random.default_rng(0))
@@ -211,10 +215,11 @@ def test_noisy_student_teacher_sees_clean_pairs(monkeypatch):
 def test_pseudo_label_soft_and_augmented():
     model, _, _, unl = _problem()
     useg = pair_tensor(unl)
-    p, conf = semi.pseudo_label(model, useg, SCFG, np.random.default_rng(0), augment=False)
-    np.testing.assert_allclose(p, model.member_probs(unl).mean(0), rtol=1e-5)
+    p, conf = semi.pseudo_label(model, useg, SCFG, np.random.default_rng(0), augment_views=False)
+    # Clean: the uncropped core [w, S - w) of each segment.
+    np.testing.assert_allclose(p, model.member_probs(useg, center_mask(useg.shape[2], SCFG)).mean(0), rtol=1e-5)
     np.testing.assert_allclose(conf, np.maximum(p, 1 - p))
-    pa, _ = semi.pseudo_label(model, useg, SCFG, np.random.default_rng(0), augment=True)
+    pa, _ = semi.pseudo_label(model, useg, SCFG, np.random.default_rng(0), augment_views=True)
     assert not np.allclose(pa, p) and np.abs(pa - p).max() < 0.5
 
 
@@ -232,3 +237,72 @@ def test_no_unlabeled_pairs_falls_back_to_labels(method):
     model, lab, y, _ = _problem()
     m = train_reward(method, model, lab, y, None, SCFG, np.random.default_rng(0))
     assert m["pseudo_labels"] == 0 and np.isfinite(m["loss"])
+
+
+def test_strapper_accounts_distinct_kept_pairs_and_their_accuracy(monkeypatch):
+    model, lab, y, unl = _problem(n_unl=6)
+    fake = np.array([0.999, 0.5, 0.001, 0.9, 0.995, 0.7], np.float32)
+    monkeypatch.setattr(self_training, "pseudo_label", lambda *a, **k: (fake, np.maximum(fake, 1 - fake)))
+    m = train_reward("strapper", model, lab, y, unl, replace(SCFG, semi_threshold=0.99), np.random.default_rng(0))
+    truth = pair_truth(unl)  # (6,) from the pairs' true rewards
+    kept = np.array([0, 2, 4])
+    expected = np.mean((fake[kept] > 0.5) == truth[kept])
+    assert m["pseudo_labels"] == 3 and m["pseudo_label_candidates"] == 6
+    assert m["pseudo_label_accuracy"] == pytest.approx(expected)
+    assert m["iterations"][0]["pseudo_label_accuracy"] == pytest.approx(expected)
+
+
+def test_pair_truth_reads_the_labeled_window_only():
+    pairs = make_pairs(50, h=14, seed=2)
+    inner = pair_truth(pairs, margin=2)
+    np.testing.assert_array_equal(inner, oracle_labels(pairs.window(2)))
+    assert not np.array_equal(inner, pair_truth(pairs))  # the margins change some answers
+    tie = pairs.take(np.array([0]))
+    tie = PairBatch(tie.left, tie.left)  # (NamedTuple._replace trips over PairBatch.__len__)
+    assert np.isnan(pair_truth(tie)[0])
+
+
+@pytest.mark.parametrize("method", ["pl", "surf", "fixmatch"])
+def test_online_pseudo_labels_count_distinct_pairs(method):
+    model, lab, y, unl = _problem(n_unl=40)
+    # τ = 0.5 keeps every draw; 30 updates of 64 draws per member cover all 40 pairs many times over.
+    m = train_reward(method, model, lab, y, unl, replace(SCFG, semi_threshold=0.5), np.random.default_rng(0),
+                     updates=30)  # fmt: skip
+    assert m["pseudo_labels"] == 40 and m["updates"] == 30
+    assert 0.0 <= m["pseudo_label_accuracy"] <= 1.0
+    strict = train_reward(method, _problem(n_unl=40)[0], lab, y, unl, replace(SCFG, semi_threshold=1.0),
+                          np.random.default_rng(0), updates=30)  # fmt: skip
+    assert strict["pseudo_labels"] == 0 and math.isnan(strict["pseudo_label_accuracy"])
+
+
+def test_no_crop_methods_never_read_the_margins():
+    # Labels are about [m, S - m): a method without crops must train the same whatever the margins hold.
+    outs = []
+    for noise in (0.0, 5.0):
+        model, lab, y, _ = _problem(h=14)
+        obs = lab.left.obs.copy()
+        obs[:, :2] += noise
+        obs[:, -2:] -= noise
+        lab = PairBatch(SegmentBatch(obs, *lab.left[1:]), lab.right)
+        train_reward("pebble", model, lab, y, None, SCFG, np.random.default_rng(0), margin=2, updates=10)
+        outs.append(semi.checksum(model))
+    assert outs[0] == pytest.approx(outs[1], rel=1e-12)
+
+
+def test_crop_margin_and_aligned_starts():
+    cfg = SemiConfig(semi_crop_window=5, semi_crop_range=5)
+    starts, lengths = crop_params((2000,), 60, cfg, np.random.default_rng(0), margin=5)
+    assert lengths.min() == 45 and lengths.max() == 55 and (starts + lengths[:, None] <= 60).all()
+    covered = crop_mask(starts, lengths, 60).numpy()[:, 0]  # (N, S) left side
+    # SURF-sized crops keep most of the labeled window [5, 55) and often its last step (issue 11: 94 %, 60 %).
+    assert covered[:, 5:55].mean() > 0.9 and 0.5 < covered[:, 54].mean() < 0.7
+    aligned, _ = crop_params((2000,), 60, replace(cfg, semi_crop_aligned=True), np.random.default_rng(0), margin=5)
+    np.testing.assert_array_equal(aligned[:, 0], aligned[:, 1])
+
+
+def test_fit_runs_exactly_the_given_updates():
+    model, lab, y, _ = _problem()
+    steps = []
+    m = model.fit(lab, y, np.random.default_rng(0), updates=7, on_update=steps.append)
+    assert m["updates"] == 7 and steps == list(range(1, 8)) and m["epochs"] == 4  # 64 labels, batch 32
+    assert m["train_accuracy"] == pytest.approx(model.accuracy(lab, y))

@@ -294,6 +294,7 @@ def test_sql_sink_writes_metrics_rounds_and_waiting(engine, run):
             "reward_accuracy": 0.75,
             "loss": 0.3,
             "pseudo_labels": 7,
+            "pseudo_label_accuracy": 6 / 7,
             "pseudo_label_candidates": 40,
             "confidence_hist": [1, 2, 37],
             "confidence_bins": [0.5, 0.7, 0.9, 1.0],
@@ -309,6 +310,7 @@ def test_sql_sink_writes_metrics_rounds_and_waiting(engine, run):
         assert [(m.env_step, m.reward_accuracy) for m in ms] == [(1000, None), (1200, 0.75)]
         (rd,) = s.exec(select(PseudoLabelRound)).scalars().all()
         assert (rd.round, rd.n_candidates, rd.n_passed) == (1, 40, 7)
+        assert rd.accuracy == pytest.approx(6 / 7) and (rd.env_step, rd.labels_used) == (1200, 4)
         assert rd.histogram == {"edges": [0.5, 0.7, 0.9, 1.0], "counts": [1, 2, 37]}
 
 

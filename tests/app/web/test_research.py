@@ -80,6 +80,9 @@ def test_metrics_and_pseudo_rounds(client_as, add_pairs, engine):
                 n_passed=40,
                 threshold=0.9,
                 histogram={"edges": [0.5, 0.75, 1.0], "counts": [60, 40]},
+                accuracy=0.925,
+                env_step=6000,
+                labels_used=10,
             )
         )
         s.commit()
@@ -89,6 +92,7 @@ def test_metrics_and_pseudo_rounds(client_as, add_pairs, engine):
     assert c.get(f"/api/runs/run1/metrics?after={pts[1]['id']}").get_json()[0]["env_step"] == 2000
     (rnd,) = c.get("/api/runs/run1/pseudo").get_json()
     assert rnd["n_passed"] == 40 and rnd["histogram"]["counts"] == [60, 40]
+    assert rnd["accuracy"] == 0.925 and rnd["env_step"] == 6000 and rnd["labels_used"] == 10
 
 
 def test_agreement_endpoint(client_as, add_pairs, send, engine):

@@ -1,0 +1,213 @@
+"""The reward benchmark's outputs: results.csv, curve.csv, table.md, accuracy.png, updates.png.
+
+``table.md`` shows each method's mean and, against ``pebble``, the paired difference with its
+bootstrap 95 % CI (``learner/bench/stats.py``); what each method did (distinct pseudo-labels kept,
+their accuracy against the oracle, train accuracy, updates, seconds); and the two fairness checks of
+self-training against pebble: pebble given the same number of updates (twice the schedule: teacher +
+student) and pebble given the same wall-clock time (read off its accuracy-vs-updates curve).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from learner.bench.stats import by_seed, markdown_table, mean_ci, paired, summarise, verdict
+
+COLUMNS = ("method", "labels", "seed", "accuracy", "trap_accuracy", "random_accuracy", "spearman", "unlabeled",
+           "pseudo_labels", "pseudo_label_accuracy", "train_accuracy", "teacher_train_accuracy", "updates",
+           "fit_s", "test_pairs", "test_traps", "near_duplicates_dropped", "teacher")  # fmt: skip
+CURVE_COLUMNS = ("labels", "seed", "factor", "updates", "fit_s", "train_accuracy", "accuracy", "trap_accuracy")
+SELF_TRAINING = ("ns", "strapper")
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temp file and a rename."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _fmt(v) -> str:
+    return f"{v:.4f}" if isinstance(v, float) else str(v)
+
+
+def _csv(rows: list[dict], columns: tuple[str, ...]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: _fmt(r.get(k, "")) for k in columns})
+    return buf.getvalue()
+
+
+def _mean_table(rows: list[dict], keys: list[tuple[str, str, str]]) -> str:
+    """Method × budget cells of several means (``key``, label, format)."""
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    budgets = sorted({r["labels"] for r in rows})
+    head = "| method | " + " | ".join(f"{n} labels" for n in budgets) + " |"
+    lines = [head, "|---|" + "---|" * len(budgets)]
+    stats = {k: summarise(rows, k) for k, _, _ in keys}
+    for m in methods:
+        cells = []
+        for n in budgets:
+            parts = []
+            for k, label, fmt in keys:
+                v = stats[k][(m, n)][0]
+                parts.append(f"{label} {'–' if math.isnan(v) else format(v, fmt)}")
+            cells.append(", ".join(parts))
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def pebble_at(curve: list[dict], labels: int, seed: int, factor: float | None = None,
+              seconds: float | None = None) -> float:  # fmt: skip
+    """pebble's held-out accuracy at a multiple of the schedule, or after at most ``seconds`` of training."""
+    pts = sorted((c for c in curve if c["labels"] == labels and c["seed"] == seed), key=lambda c: c["updates"])
+    if factor is not None:
+        hit = [c["accuracy"] for c in pts if c["factor"] == factor]
+        return hit[0] if hit else math.nan
+    within = [c for c in pts if c["fit_s"] <= seconds]
+    return within[-1]["accuracy"] if within else math.nan
+
+
+def fairness_table(rows: list[dict], curve: list[dict]) -> str:
+    """Self-training minus pebble at equal updates (2× schedule) and at equal wall-clock time, with CIs."""
+    budgets = sorted({r["labels"] for r in rows})
+    lines = ["| method | comparison | " + " | ".join(f"{n} labels" for n in budgets) + " |",
+             "|---|---|" + "---|" * len(budgets)]  # fmt: skip
+    for m in [m for m in SELF_TRAINING if any(r["method"] == m for r in rows)]:
+        for name, how in (("pebble at equal updates (2× schedule)", "updates"), ("pebble at equal wall clock", "time")):
+            cells = []
+            for n in budgets:
+                mine = {r["seed"]: r for r in rows if r["method"] == m and r["labels"] == n}
+                base = {s: pebble_at(curve, n, s, factor=2.0) if how == "updates" else
+                        pebble_at(curve, n, s, seconds=r["fit_s"]) for s, r in mine.items()}  # fmt: skip
+                fake = [{"method": m, "labels": n, "seed": s, "accuracy": r["accuracy"]} for s, r in mine.items()]
+                fake += [{"method": "base", "labels": n, "seed": s, "accuracy": v} for s, v in base.items()]
+                d, lo, hi, k = paired(fake, m, "base", n, "accuracy")
+                cells.append("–" if math.isnan(d) else f"Δ {d:+.3f} [{lo:+.3f}, {hi:+.3f}] {verdict(lo, hi)}")
+            lines.append(f"| {m} | vs {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_outputs(rows: list[dict], curve: list[dict], out: Path, title: str = "", config: dict | None = None,
+                  failures: list[str] | None = None) -> None:  # fmt: skip
+    """Every output file, each written atomically."""
+    atomic_write_text(out / "results.csv", _csv(rows, COLUMNS))
+    atomic_write_text(out / "curve.csv", _csv(curve, CURVE_COLUMNS))
+    if config is not None:
+        atomic_write_text(out / "config.json", json.dumps(config, indent=2, default=str))
+    seeds = sorted({r["seed"] for r in rows})
+    parts = [f"# Reward benchmark — {title}", "",
+             f"Seeds {', '.join(map(str, seeds))} (paired: the same split, labels and initial weights per seed). "
+             "Cells: mean over seeds; Δ = paired difference to pebble with its bootstrap 95 % CI, **bold** when "
+             "the CI is above 0, ▼ when below; otherwise a tie.", ""]  # fmt: skip
+    for key, name in (("accuracy", "Preference accuracy (held-out)"), ("trap_accuracy", "Accuracy on trap twins"),
+                      ("spearman", "Spearman ρ, predicted vs true segment return")):  # fmt: skip
+        parts += [f"## {name}", "", markdown_table(rows, key), ""]
+    parts += ["## What each fit did", "",
+              "pl: distinct unlabeled pairs kept (confidence ≥ τ at least once, or in the teacher's round), "
+              "pl acc: their agreement with the oracle; train: accuracy on the labels after the last update "
+              "(teacher's for ns/strapper in the next table); upd: minibatch updates (teacher + student); s: seconds.",
+              "", _mean_table(rows, [("pseudo_labels", "pl", ".0f"), ("pseudo_label_accuracy", "pl acc", ".3f"),
+                                     ("train_accuracy", "train", ".3f"), ("updates", "upd", ".0f"),
+                                     ("fit_s", "s", ".1f")]), "",
+              "Lowest train accuracy over seeds (students; teachers for ns/strapper):", "",
+              _min_table(rows), ""]  # fmt: skip
+    if curve:
+        parts += ["## Self-training against pebble given as much training", "", fairness_table(rows, curve), ""]
+    if failures:
+        parts += ["## Failed fits", "", *[f"- {f}" for f in failures], ""]
+    atomic_write_text(out / "table.md", "\n".join(parts))
+    plot_accuracy(rows, out / "accuracy.png", title)
+    if curve:
+        plot_updates(curve, out / "updates.png", title)
+
+
+def _min_table(rows: list[dict]) -> str:
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    budgets = sorted({r["labels"] for r in rows})
+    lines = ["| method | " + " | ".join(f"{n} labels" for n in budgets) + " |", "|---|" + "---|" * len(budgets)]
+    for m in methods:
+        cells = []
+        for n in budgets:
+            s = np.array(list(by_seed(rows, m, n, "train_accuracy").values()))
+            t = np.array(list(by_seed(rows, m, n, "teacher_train_accuracy").values()))
+            cell = "–" if not len(s) or np.isnan(s).all() else f"{np.nanmin(s):.3f}"
+            if len(t) and not np.isnan(t).all():
+                cell += f" (teacher {np.nanmin(t):.3f})"
+            cells.append(cell)
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _axes():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_accuracy(rows: list[dict], path: Path, title: str = "") -> None:
+    """Accuracy and trap accuracy vs labels (log x), one line per method, bootstrap 95 % CI bands."""
+    from learner.bench.plots import _save_atomic
+
+    plt = _axes()
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    budgets = sorted({r["labels"] for r in rows})
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharex=True)
+    panels = ((axes[0], "accuracy", "held-out accuracy"), (axes[1], "trap_accuracy", "trap-twin accuracy"))
+    for ax, key, label in panels:
+        for m in methods:
+            stats = [mean_ci(np.array([v for v in by_seed(rows, m, n, key).values() if not math.isnan(v)]))
+                     for n in budgets]  # fmt: skip
+            mean, lo, hi = (np.array(x) for x in zip(*stats))
+            (line,) = ax.plot(budgets, mean, marker="o", lw=2, label=m)
+            ax.fill_between(budgets, np.clip(lo, 0, 1), np.clip(hi, 0, 1), color=line.get_color(), alpha=0.15)
+        ax.set_xscale("log")
+        ax.minorticks_off()
+        ax.set_xticks(budgets, [str(n) for n in budgets])
+        ax.set_xlabel("labels")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(title, fontsize=8)
+    _save_atomic(fig, path)
+    plt.close(fig)
+
+
+def plot_updates(curve: list[dict], path: Path, title: str = "") -> None:
+    """pebble's held-out (solid) and train (dashed) accuracy vs updates per fit, one colour per budget."""
+    from learner.bench.plots import _save_atomic
+
+    plt = _axes()
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for n in sorted({c["labels"] for c in curve}):
+        pts = [c for c in curve if c["labels"] == n]
+        ups = sorted({c["updates"] for c in pts})
+        stats = [mean_ci(np.array([c["accuracy"] for c in pts if c["updates"] == u])) for u in ups]
+        mean, lo, hi = (np.array(x) for x in zip(*stats))
+        train = [np.mean([c["train_accuracy"] for c in pts if c["updates"] == u]) for u in ups]
+        (line,) = ax.plot(ups, mean, marker="o", lw=2, label=f"{n} labels")
+        ax.fill_between(ups, np.clip(lo, 0, 1), np.clip(hi, 0, 1), color=line.get_color(), alpha=0.15)
+        ax.plot(ups, train, ls="--", lw=1, color=line.get_color())
+        sched = [c["updates"] for c in pts if c["factor"] == 1.0]
+        if sched:
+            ax.axvline(np.median(sched), color=line.get_color(), lw=0.8, alpha=0.5)
+    ax.set_xscale("log")
+    ax.set_xlabel("minibatch updates per fit (vertical lines: the schedule)")
+    ax.set_ylabel("pebble accuracy (solid held-out, dashed train)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=8)
+    _save_atomic(fig, path)
+    plt.close(fig)

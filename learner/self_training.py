@@ -1,0 +1,99 @@
+"""Self-training (STRAPPER Algorithm 1): a teacher fit to convergence pseudo-labels D_U, a student learns D_L ∪ D_U^k.
+
+``ns`` is Noisy Student (the teacher labels clean pairs, only the student sees noise); ``strapper`` has
+the teacher label augmented pairs and adds the peer term of Eq. peerloss to the student's loss. The
+teacher gets the whole schedule before it labels anything; the student starts from the teacher
+(Algorithm 1) unless ``semi_student_reinit``, and gets the whole schedule again.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from learner.augment import center_mask, peer_extra_loss
+from learner.config import SemiConfig
+from learner.reward_model import LabeledStep, RewardEnsemble
+from learner.semi_base import FitData, augment, checksum, crop_weights, fit, unlabeled_set
+from learner.unlabeled import PairSet
+
+#: Pairs per no-grad chunk when a teacher pseudo-labels the unlabeled set.
+_LABEL_CHUNK = 256
+
+
+@torch.inference_mode()
+def pseudo_label(
+    teacher: RewardEnsemble, useg: Tensor, cfg: SemiConfig, rng: np.random.Generator, augment_views: bool,
+    margin: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Teacher's ensemble-mean soft labels ``P`` ``(Nu,)`` and confidences max(P, 1-P) ``(Nu,)``.
+
+    With ``augment_views`` the teacher sees an amplitude-scaled, temporally cropped copy (STRAPPER §4.1);
+    without, the uncropped core (SURF's pseudo-labeling window).
+    """
+    out = []
+    core = center_mask(useg.shape[2], cfg, teacher.device, margin)  # (S,)
+    for i in range(0, len(useg), _LABEL_CHUNK):
+        seg, mask = useg[i : i + _LABEL_CHUNK], core  # (c, 2, S, D)
+        if augment_views:
+            seg, mask = augment(seg, teacher.obs_dim, cfg, rng, margin)
+        out.append(torch.sigmoid(teacher.pair_logits(seg, mask)).mean(0))  # (c,)
+    p = torch.cat(out).cpu().numpy() if out else np.zeros(0, np.float32)
+    return p, np.maximum(p, 1 - p)
+
+
+def self_train(model: RewardEnsemble, data: FitData, cfg: SemiConfig, rng: np.random.Generator,
+               teacher_aug: bool, student_amp: bool, alpha: float) -> dict:  # fmt: skip
+    """Fit a teacher on D_L, then rounds of: pseudo-label D_U, train a student on D_L ∪ D_U^k, hand over."""
+    teacher_fit = fit(model, data, rng)
+    account = unlabeled_set(model, data, cfg, rng)
+    teacher, rounds, conf = model, [], np.zeros(0)
+    crop = crop_weights(data, cfg, rng, model.device)  # STRAPPER keeps SURF's crops of labeled pairs
+    metrics: dict[str, Any] = dict(teacher_fit)
+    for _ in range(cfg.semi_iterations):
+        p, conf = pseudo_label(teacher, data.unlabeled, cfg, rng, augment_views=teacher_aug, margin=data.margin)
+        kept = np.flatnonzero(conf >= cfg.semi_threshold)
+        account.assign(kept, p[kept])
+        # The kept pairs (K, 2, S, D) as a view when they are a PairSet (up to 100k pairs at 1,000 labels).
+        uk = data.unlabeled.subset(kept) if isinstance(data.unlabeled, PairSet) else data.unlabeled[kept]
+        pk = torch.as_tensor(p[kept], device=model.device)  # (K,)
+        student = teacher
+        if cfg.semi_student_reinit:
+            seed = int(rng.integers(2**31))
+            student = RewardEnsemble(model.obs_dim, model.act_dim, model.cfg, seed, str(model.device))
+        su = unlabeled_set(student, data, cfg, rng, useg=uk, truth=data.truth[kept])
+
+        def extra(step: LabeledStep, student=student, su=su, pk=pk) -> Tensor:
+            lu, yu = step.logits[:, :0], step.y[:, :0]  # (E, 0): no confident pseudo-label this round
+            if su:
+                idx, seg = su.batch()
+                seg, mask = augment(seg, student.obs_dim, cfg, rng, data.margin, amp=student_amp)
+                lu = student.pair_logits(seg, mask)  # (E, U)
+                yu = pk[torch.as_tensor(idx, device=student.device)]  # (E, U) soft pseudo-labels
+            # Peer samples n2 drawn independently from the mixed minibatch (D_L ∪ D_U^k).
+            m = step.logits.shape[1] + lu.shape[1]
+            n2 = torch.as_tensor(rng.integers(0, m, size=(lu.shape[0], m)), device=lu.device)  # (E, B+U)
+            return peer_extra_loss(step.logits, step.y, lu, yu, n2, cfg.semi_lambda, alpha)
+
+        before = checksum(teacher)
+        metrics = fit(student, data, rng, crop=crop, extra_loss=extra)
+        correct = account.report(conf)
+        rounds.append({"pseudo_labels": len(kept), "pseudo_label_accuracy": correct["pseudo_label_accuracy"],
+                       "teacher_checksum": before, "student_checksum": checksum(student), **metrics})  # fmt: skip
+        teacher = student  # the student of round k is the teacher of round k+1
+    if teacher is not model:
+        model.load_state_dict(teacher.state_dict())
+    return {**metrics, **account.report(conf), "teacher_fit": teacher_fit, "iterations": rounds}
+
+
+def ns(model, data, cfg, rng) -> dict:
+    """Noisy Student: the teacher labels clean pairs; only the student sees noise (amplitude + crop)."""
+    return self_train(model, data, cfg, rng, teacher_aug=False, student_amp=True, alpha=0.0)
+
+
+def strapper(model, data, cfg, rng) -> dict:
+    """STRAPPER: soft pseudo-labels of augmented pairs, student on crops with Eq. peerloss (α peer term)."""
+    return self_train(model, data, cfg, rng, teacher_aug=True, student_amp=False, alpha=cfg.semi_peer_alpha)

@@ -1,0 +1,49 @@
+"""Paired statistics of the benchmarks: bootstrap CIs of paired differences and the verdicts."""
+
+import math
+
+import numpy as np
+import pytest
+
+from learner.bench.stats import markdown_table, paired, paired_ci, verdict
+
+
+def test_paired_ci_of_a_constant_difference_is_that_difference():
+    a = np.array([0.8, 0.7, 0.9, 0.6])
+    d, lo, hi = paired_ci(a + 0.05, a)
+    assert d == pytest.approx(0.05) and lo == pytest.approx(0.05) and hi == pytest.approx(0.05)
+    assert verdict(lo, hi) == "beats" and verdict(-hi, -lo) == "worse"
+
+
+def test_paired_ci_pairs_by_seed_not_by_pool():
+    # Seeds differ a lot from each other, the method adds +0.01 on every one: paired, that is a clear win.
+    base = np.array([0.60, 0.95, 0.70, 0.85, 0.75, 0.90, 0.65, 0.80, 0.72, 0.88])
+    d, lo, hi = paired_ci(base + 0.01 + np.linspace(-0.002, 0.002, 10), base)
+    assert lo > 0 and d == pytest.approx(0.01)
+    # A difference that flips sign from seed to seed is a tie.
+    d, lo, hi = paired_ci(base + np.array([0.02, -0.02] * 5), base)
+    assert lo < 0 < hi and verdict(lo, hi) == "tie"
+
+
+def test_paired_ci_edge_cases():
+    assert all(math.isnan(v) for v in paired_ci(np.array([]), np.array([])))
+    d, lo, hi = paired_ci(np.array([0.9]), np.array([0.8]))
+    assert d == pytest.approx(0.1) and math.isnan(lo) and verdict(lo, hi) == "n/a"
+    d, _, _ = paired_ci(np.array([0.9, np.nan, 0.7]), np.array([0.8, 0.5, 0.6]))
+    assert d == pytest.approx(0.1)  # the NaN pair is dropped, not the whole comparison
+
+
+def test_table_marks_only_wins_outside_the_noise():
+    rows = []
+    for s in range(10):
+        base = 0.7 + 0.02 * s
+        rows += [{"method": "pebble", "labels": 50, "seed": s, "accuracy": base},
+                 {"method": "good", "labels": 50, "seed": s, "accuracy": base + 0.03},
+                 {"method": "bad", "labels": 50, "seed": s, "accuracy": base - 0.03},
+                 {"method": "noisy", "labels": 50, "seed": s, "accuracy": base + (0.03 if s % 2 else -0.03)}]
+    table = markdown_table(rows, "accuracy")
+    lines = {line.split("|")[1].strip(): line for line in table.splitlines()[2:]}
+    assert "**Δ +0.030 [+0.030, +0.030]**" in lines["good"]
+    assert "▼" in lines["bad"] and "**" not in lines["bad"]
+    assert "**" not in lines["noisy"] and "▼" not in lines["noisy"]
+    assert paired(rows, "noisy", "pebble", 50, "accuracy")[3] == 10
