@@ -47,9 +47,9 @@ def _apply_sets(cfg, overrides):
 @click.command("reward")
 @click.option("--env", "env", type=click.Choice(ENV_NAMES), default=None,
               help="Env whose cached segment pool is used (built on first use). Required without --pool.")
-@click.option("--labels", default="50,100,200,500,1000", show_default=True, help="Comma-separated label budgets.")
+@click.option("--labels", default=None, help="Comma-separated budgets [default: 50,100,200,500,1000; quick 20,50].")
 @click.option("--methods", default=_DEFAULT_METHODS, show_default=True, help="Comma-separated methods.")
-@click.option("--seeds", default="0,1,2,3,4,5,6,7,8,9", show_default=True, help="Comma-separated paired seeds.")
+@click.option("--seeds", default=None, help="Comma-separated paired seeds [default: 0-9; quick 0,1,2].")
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="Folder for the outputs.")
 @click.option("--pool", "pool_file", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Pairs with true_rewards in the JSONL contract (.jsonl or .jsonl.gz) instead of the pool.")
@@ -67,8 +67,11 @@ def _apply_sets(cfg, overrides):
 @click.option("--time-costs", is_flag=True, help="Also time reward learning at the paper's sizes (3 × 256×3).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a BenchConfig, RewardConfig or SemiConfig field, e.g. semi_threshold=0.95.")
+@click.option("--tier", type=click.Choice(["validation", "main", "ablation", "breadth", "size"]), default=None,
+              help="Run a whole tier of docs/benchmarks.md into --out/<run>/ (ignores the run options above).")
+@click.option("--only", default="", help="With --tier: comma-separated run names to do (default all).")
 def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, cache_dir, jobs, size, validation,
-                   time_costs, overrides) -> None:
+                   time_costs, overrides, tier, only) -> None:
     """Train every method at every label budget and seed; write results.csv, table.md, accuracy.png."""
     from dataclasses import replace
 
@@ -78,6 +81,13 @@ def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, 
     from learner.semi import METHODS
     from learner.teachers import make_teacher
 
+    if tier is not None:
+        from learner.bench.tiers import run_tier
+
+        done = run_tier(tier, out, make_runner(jobs), cache_dir, tuple(n for n in only.split(",") if n))
+        for r in done:
+            click.echo(f"{r['name']}: {r['fits']} fits in {r['wall_s']:.0f} s -> {out}/{r['name']}/")
+        return
     if env is None and pool_file is None:
         raise click.UsageError("give --env NAME or --pool FILE.jsonl")
     names = [m.strip() for m in methods.split(",") if m.strip()]
@@ -89,6 +99,8 @@ def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, 
         make_teacher(teacher, 0)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--teacher") from None
+    labels = labels or ("20,50" if quick else "50,100,200,500,1000")
+    seeds = seeds or ("0,1,2" if quick else ",".join(map(str, range(10))))
     budgets = _int_list(labels, "--labels")
     cfg = quick_config() if quick else paper_config() if size == "paper" else BenchConfig()
     if validation:

@@ -1,0 +1,104 @@
+"""The reward benchmark's tiers: named sets of runs that reproduce a table of docs/benchmarks.md each.
+
+``preflab bench reward --tier NAME --out DIR`` runs every run of the tier into ``DIR/<run>/`` and
+writes ``DIR/tier.json`` (the runs, their wall time). The tiers:
+
+- ``validation``: pebble's accuracy against updates on the validation pools (pool seed 1), which the
+  schedule in ``learner.config.REWARD_SCHEDULES`` was chosen from, and the τ / α sweeps.
+- ``main``: walker_walk and button-press, all seven methods, 50-1000 labels, 10 paired seeds, oracle.
+- ``ablation``: aligned vs independent crop starts (surf, strapper) on the main tier's pools.
+- ``breadth``: four more envs (pebble, surf, strapper; 50/200/1000 labels; 5 seeds), and B-Pref's
+  mistake (ε = 0.1) and stochastic teachers on walker_walk and button-press.
+- ``size``: the paper's reward nets (3 × 256×3, batch 128, μ = 4), pebble/surf/strapper, 5 seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from learner.bench.reward import DEFAULT_METHODS, BenchConfig, paper_config, run_benchmark
+from learner.bench.runner import Runner
+
+MAIN_ENVS = ("walker_walk", "button-press")
+BREADTH_ENVS = ("quadruped_walk", "window-open", "door-open", "drawer-open")
+BUDGETS = (50, 100, 200, 500, 1000)
+TEN, FIVE = tuple(range(10)), tuple(range(5))
+
+
+@dataclass(frozen=True)
+class TierRun:
+    """One ``run_benchmark`` call of a tier."""
+
+    name: str
+    env: str
+    methods: tuple[str, ...]
+    labels: tuple[int, ...]
+    seeds: tuple[int, ...]
+    teacher: str = "oracle"
+    paper: bool = False
+    sets: dict = field(default_factory=dict)
+    """BenchConfig / SemiConfig / RewardConfig fields (by name) changed for this run."""
+
+
+def _validation() -> list[TierRun]:
+    runs = [TierRun(f"schedule-{e}", e, ("pebble",), BUDGETS, FIVE,
+                    sets={"pool_seed": 1, "reward_updates": 200, "reward_update_epochs": 0.0,
+                          "curve": (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)}) for e in MAIN_ENVS]  # fmt: skip
+    for e in MAIN_ENVS:
+        for tau in (0.9, 0.95, 0.99):
+            runs.append(TierRun(f"tau{tau:g}-{e}", e, ("surf", "strapper"), (50, 200), FIVE,
+                                sets={"pool_seed": 1, "semi_threshold": tau}))  # fmt: skip
+        for alpha in (0.0, 0.1, 0.5):  # α = 1 is the τ sweep's strapper at its τ
+            runs.append(TierRun(f"alpha{alpha:g}-{e}", e, ("strapper",), (50, 200), FIVE,
+                                sets={"pool_seed": 1, "semi_peer_alpha": alpha}))  # fmt: skip
+    return runs
+
+
+TIERS: dict[str, list[TierRun]] = {
+    "validation": _validation(),
+    "main": [TierRun(f"main-{e}", e, DEFAULT_METHODS, BUDGETS, TEN) for e in MAIN_ENVS],
+    "ablation": [TierRun(f"aligned-{e}", e, ("surf", "strapper"), BUDGETS, TEN, sets={"semi_crop_aligned": True})
+                 for e in MAIN_ENVS],  # fmt: skip
+    "breadth": [TierRun(f"breadth-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE)
+                for e in BREADTH_ENVS]
+    + [TierRun(f"{t.split(':')[0]}-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE, teacher=t)
+       for t in ("mistake:eps=0.1", "stochastic") for e in MAIN_ENVS],
+    "size": [TierRun(f"paper-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE, paper=True)
+             for e in MAIN_ENVS],
+}  # fmt: skip
+
+
+def tier_config(run: TierRun) -> BenchConfig:
+    """The BenchConfig of one tier run: the cpu (or paper) sizes with ``run.sets`` applied."""
+    cfg = paper_config() if run.paper else BenchConfig()
+    for key, value in run.sets.items():
+        for part in ("semi", "reward"):
+            sub = getattr(cfg, part)
+            if hasattr(sub, key):
+                cfg = replace(cfg, **{part: replace(sub, **{key: value})})
+                break
+        else:
+            cfg = replace(cfg, **{key: value})
+    return cfg
+
+
+def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir: str | Path | None = None,
+             only: tuple[str, ...] = ()) -> list[dict]:  # fmt: skip
+    """Every run of tier ``name`` (or the ``only`` ones) into ``out/<run>/``; returns their summaries."""
+    if name not in TIERS:
+        raise ValueError(f"unknown tier {name!r}; choose one of {', '.join(TIERS)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    done = []
+    for run in TIERS[name]:
+        if only and run.name not in only:
+            continue
+        t0 = time.perf_counter()
+        rows = run_benchmark(run.env, list(run.labels), list(run.methods), list(run.seeds), out / run.name,
+                             tier_config(run), teacher=run.teacher, cache_dir=cache_dir, runner=runner)  # fmt: skip
+        done.append({**asdict(run), "fits": len(rows), "wall_s": round(time.perf_counter() - t0, 1)})
+        (out / "tier.json").write_text(json.dumps({"tier": name, "runs": done}, indent=2, default=str))
+    return done

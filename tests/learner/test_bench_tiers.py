@@ -1,0 +1,38 @@
+"""The benchmark tiers: every run names real envs, methods and config fields; sets reach the config."""
+
+import pytest
+
+from learner.bench.tiers import TIERS, run_tier, tier_config
+from learner.envs import ENVS
+from learner.semi import METHODS
+from learner.teachers import make_teacher
+
+
+@pytest.mark.parametrize("name", sorted(TIERS))
+def test_tier_runs_are_well_formed(name):
+    runs = TIERS[name]
+    assert runs and len({r.name for r in runs}) == len(runs)
+    for r in runs:
+        assert r.env in ENVS and set(r.methods) <= set(METHODS)
+        make_teacher(r.teacher, 0)
+        cfg = tier_config(r)  # every `sets` key lands on a real field
+        for key, value in r.sets.items():
+            holder = next(o for o in (cfg.semi, cfg.reward, cfg) if hasattr(o, key))
+            assert getattr(holder, key) == value
+
+
+def test_tier_sizes_match_the_issue():
+    main = TIERS["main"]
+    assert {r.env for r in main} == {"walker_walk", "button-press"}
+    assert all(len(r.methods) == 7 and r.labels == (50, 100, 200, 500, 1000) and len(r.seeds) >= 10 for r in main)
+    size = TIERS["size"]
+    cfg = tier_config(size[0])
+    assert (cfg.reward.reward_hidden_dim, cfg.reward.reward_hidden_depth, cfg.reward.reward_batch_size,
+            cfg.semi.semi_mu) == (256, 3, 128, 4)  # fmt: skip
+    assert {r.teacher for r in TIERS["breadth"]} == {"oracle", "mistake:eps=0.1", "stochastic"}
+    assert all(r.sets["pool_seed"] == 1 for r in TIERS["validation"])  # chosen on the validation pool only
+
+
+def test_unknown_tier_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="unknown tier 'huge'"):
+        run_tier("huge", tmp_path)
