@@ -30,6 +30,9 @@ def test_bench_loop_writes_metrics_summary_and_curves(tmp_path):
     assert summary["methods"]["pebble"]["labels_used"] == 20
     assert summary["methods"]["sac"]["labels_used"] == 0
     assert summary["overhead_vs_sac"]["pebble"] > 0
+    (run,) = [r for r in summary["runs"] if r["method"] == "pebble"]
+    assert [s["labels_used"] for s in run["sessions"]] == [r["labels_used"] for r in pebble_feedback]
+    assert all(s["updates"] == 10 and s["pseudo_labels"] == 0 for s in run["sessions"])  # pebble keeps none
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "steps/s" in res.output
 

@@ -72,10 +72,17 @@ def _summarise(records: list[dict], runs: list[dict]) -> dict:
     for run in runs:
         mine = [r for r in episodes if r["method"] == run["method"] and r["seed"] == run["seed"]]
         last = mine[-5:]
+        sessions = [r for r in records if r.get("event") == "feedback" and r["method"] == run["method"]
+                    and r["seed"] == run["seed"]]  # fmt: skip
         per_run.append({
             **run,
             "final_return": float(np.mean([r["episode_return"] for r in last])) if last else None,
             "final_success": float(np.mean([r["success"] for r in last])) if last else None,
+            # What the reward learner did at each feedback session (pseudo-labels: distinct unlabeled pairs
+            # kept and their agreement with the true reward; train accuracy after the session's fit).
+            "sessions": [{k: s.get(k) for k in ("env_step", "labels_used", "pseudo_labels", "pseudo_label_accuracy",
+                                               "pseudo_label_candidates", "train_accuracy", "updates",
+                                               "reward_accuracy")} for s in sessions],
         })
     by_method: dict[str, dict] = {}
     for m in dict.fromkeys(r["method"] for r in per_run):

@@ -28,14 +28,23 @@ from typing import NamedTuple
 
 import numpy as np
 
-from learner.bench.twins import Policy, Rollout, branch, dmc_tail, metaworld_start, metaworld_tail, rollout
+from learner.bench.twins import (
+    Policy,
+    Rollout,
+    branch,
+    dmc_start,
+    dmc_tail,
+    metaworld_start,
+    metaworld_tail,
+    rollout,
+)
 from learner.envs import ENVS, make_env
 
 #: Bump when the pool construction changes; part of the cache key. One per env family, so that a change
 #: to one family's pools leaves the other's caches valid.
 BUILDER_VERSIONS = {
-    "dmc": 2,  # 2: H + 2·margin segments, twins branch inside the labeled window
-    "metaworld": 4,  # 4: the same, groups are goal seeds, twins balanced over goal seeds
+    "dmc": 3,  # 2: H + 2·margin segments, twins branch inside the labeled window; 3: from windows above the median
+    "metaworld": 5,  # 4: the same, groups are goal seeds, twins balanced over goal seeds; 5: 4 twins an episode
 }
 
 
@@ -65,6 +74,9 @@ class PoolConfig:
     """DMC: actor snapshots, evenly spaced from the first learning step to ``sac_steps``."""
     sac_threads: int = 2
     """DMC: torch threads for the SAC run (it runs before any fit, alone)."""
+    policy_seed: int = 0
+    """DMC: seed of the SAC run whose snapshots are the behaviours. The validation pool (pool seed 1)
+    keeps 0: the same behaviours, other episodes, so it is drawn from the test pool's distribution."""
     env_seeds: int = 10
     """Meta-World: goal seeds (button positions), the split's groups; DMC: initial-state seeds cycle too."""
     trap_twins: int = 1200
@@ -115,25 +127,51 @@ def _random_policy(act_dim: int, rng: np.random.Generator) -> Policy:
     return lambda o: rng.uniform(-1.0, 1.0, act_dim)
 
 
-def _sac_policies(env_name: str, seed: int, cfg: PoolConfig, progress) -> list[tuple[str, Policy]]:
-    """Actor snapshots of a short SAC run on the true reward, as deterministic policies."""
+def _sac_snapshots(env_name: str, cfg: PoolConfig, progress, cache_dir: str | Path | None) -> dict:
+    """Actor weights at evenly spaced points of a SAC run on the true reward, cached beside the pools when
+    given a cache folder (the test and validation pools share one run: 5 minutes of SAC on 2 cores)."""
     import torch
 
     from learner.config import preset
     from learner.loop import Learner
-    from learner.sac import Actor
 
+    path = None if cache_dir is None else Path(cache_dir) / (
+        f"{env_name}-sac-seed{cfg.policy_seed}-{cfg.sac_steps}x{cfg.sac_checkpoints}-v{builder_version(env_name)}.pt")
+    if path is not None and path.exists():
+        return torch.load(path, weights_only=True)
     base = preset("cpu", env_name)
-    run = replace(base, loop=replace(base.loop, method="sac", seed=seed, steps=cfg.sac_steps,
+    run = replace(base, loop=replace(base.loop, method="sac", seed=cfg.policy_seed, steps=cfg.sac_steps,
                                      threads=cfg.sac_threads))  # fmt: skip
     learner = Learner(run)
-    first = run.loop.seed_steps
-    marks = np.linspace(first, cfg.sac_steps, cfg.sac_checkpoints).astype(int)
-    out = []
-    for mark in marks:
+    snaps = {}
+    for mark in np.linspace(run.loop.seed_steps, cfg.sac_steps, cfg.sac_checkpoints).astype(int):
         learner.run(int(mark), progress=progress)
-        actor = Actor(learner.env.obs_dim, learner.env.act_dim, run.sac)
-        actor.load_state_dict(copy.deepcopy(learner.agent.actor.state_dict()))
+        snaps[f"sac@{mark}"] = copy.deepcopy(learner.agent.actor.state_dict())
+    if path is None:
+        return snaps
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save(snaps, tmp)
+    os.replace(tmp, path)
+    return snaps
+
+
+def _sac_policies(env_name: str, cfg: PoolConfig, progress, cache_dir: str | Path | None) -> list[tuple[str, Policy]]:
+    """The snapshots of :func:`_sac_snapshots` as deterministic policies."""
+    import torch
+
+    from learner.config import preset
+    from learner.sac import Actor
+
+    sac = preset("cpu", env_name).sac
+    env = make_env(env_name)
+    # One step's forward of a 256×2 actor gains nothing from a second thread, and when another process
+    # shares the cores the intra-op threads spin: the rollouts ran 7× slower with two.
+    torch.set_num_threads(1)
+    out = []
+    for name, weights in _sac_snapshots(env_name, cfg, progress, cache_dir).items():
+        actor = Actor(env.obs_dim, env.act_dim, sac)
+        actor.load_state_dict(weights)
         actor.eval()
 
         def act(o: np.ndarray, actor=actor) -> np.ndarray:
@@ -141,7 +179,8 @@ def _sac_policies(env_name: str, seed: int, cfg: PoolConfig, progress) -> list[t
                 a, _ = actor(torch.as_tensor(o, dtype=torch.float32)[None], deterministic=True)
             return a[0].numpy()
 
-        out.append((f"sac@{mark}", act))
+        out.append((name, act))
+    env.close()
     return out
 
 
@@ -164,7 +203,8 @@ def _scripted_policies(env_name: str) -> list[tuple[str, Policy]]:
 # ----- the builder -----
 
 
-def build_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(), progress=None) -> Pool:
+def build_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(), progress=None,
+               cache_dir: str | Path | None = None) -> Pool:  # fmt: skip
     """Roll out every behaviour, cut segments, build trap twins (see the module docstring)."""
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -174,7 +214,7 @@ def build_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(), pro
     env_seeds = [seed * 1000 + i for i in range(cfg.env_seeds)]
     # Meta-World: one env (button position) per goal seed; DMC: one env, reset seeds vary the start.
     envs = {g: make_env(env_name, seed=env_seeds[g]) for g in range(cfg.env_seeds if metaworld else 1)}
-    policies = _scripted_policies(env_name) if metaworld else _sac_policies(env_name, seed, cfg, tick)
+    policies = _scripted_policies(env_name) if metaworld else _sac_policies(env_name, cfg, tick, cache_dir)
     behaviours: list[tuple[str, Policy, float]] = [
         (f"{name}+noise{noise:g}", pol, noise) for name, pol in policies for noise in cfg.noise_levels
     ]
@@ -211,8 +251,9 @@ def build_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(), pro
         if made_here >= cfg.twins_per_episode:  # a fresh base episode, from the goal seed with fewest twins
             g = int(np.argmin(per_goal))
             ep_seed = int(rng.integers(2**31))
-            ep = rollout(envs[g], best_pol, cfg.episode_steps, ep_seed, cfg.trap_noise, rng)
-            tick(cfg.episode_steps)
+            ep = rollout(envs[g], best_pol, cfg.episode_steps, ep_seed, cfg.trap_noise, rng,
+                         after_success=s if metaworld else None)  # fmt: skip
+            tick(len(ep.obs))
             n_eps, made_here = n_eps + 1, 0
         made_here += 1  # every try counts, so a base episode with no usable branch point is left soon
         env = envs[g]
@@ -222,7 +263,7 @@ def build_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(), pro
                 continue
             tail = metaworld_tail(rng, best_pol)
         else:
-            start = int(rng.integers(0, cfg.episode_steps - s + 1))
+            start = dmc_start(ep, s, m, h, rng)
             tail = dmc_tail(rng, env.act_dim)
         twin = branch(env, ep, ep_seed, start, s, m + h - k, tail)
         orig = ep.cut(start, s)
@@ -275,7 +316,7 @@ def default_config(env_name: str) -> PoolConfig:
     """The pool config used for ``env_name``: Meta-World rolls out more, shorter-lived scripted episodes."""
     if ENVS[env_name].family == "metaworld":
         # Base episodes press once, so one branch point (with several tails) per base episode.
-        return PoolConfig(episodes_per_behaviour=20, twins_per_episode=2)
+        return PoolConfig(episodes_per_behaviour=20, twins_per_episode=4)
     return PoolConfig(trap_twins=1400)  # twins' groups are episodes: ~20 % (≥ 200 on every seed) held out
 
 
@@ -313,6 +354,6 @@ def get_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(),
     path = cache_path(env_name, seed, cfg, cache_dir)
     if path.exists():
         return load_pool(path), True
-    pool = build_pool(env_name, seed, cfg, progress)
+    pool = build_pool(env_name, seed, cfg, progress, cache_dir or DEFAULT_CACHE)
     save_pool(pool, path)
     return pool, False

@@ -36,11 +36,17 @@ class Rollout(NamedTuple):
 
 
 def rollout(env: Env, policy: Policy, steps: int, seed: int, noise: float, rng: np.random.Generator,
-            prefix: np.ndarray | None = None) -> Rollout:  # fmt: skip
-    """``steps`` steps from ``reset(seed)``: first the actions of ``prefix`` (if any), then the policy + noise."""
+            prefix: np.ndarray | None = None, after_success: int | None = None) -> Rollout:  # fmt: skip
+    """``steps`` steps from ``reset(seed)``: first the actions of ``prefix`` (if any), then the policy + noise.
+
+    ``after_success``: stop that many steps after the first success (a twin's base episode needs no more).
+    """
     o = env.reset(seed=seed)
     obs, act, rew, suc = [], [], [], []
+    first_success = None
     for t in range(steps):
+        if first_success is not None and after_success is not None and t >= first_success + after_success:
+            break
         if prefix is not None and t < len(prefix):
             a = prefix[t]
         else:
@@ -53,6 +59,8 @@ def rollout(env: Env, policy: Policy, steps: int, seed: int, noise: float, rng: 
         act.append(a)
         rew.append(step.reward)
         suc.append(step.success)
+        if step.success and first_success is None:
+            first_success = t
         o = step.obs
     return Rollout(np.asarray(obs, np.float32), np.asarray(act, np.float32),
                    np.asarray(rew, np.float32), np.asarray(suc, bool))  # fmt: skip
@@ -91,6 +99,14 @@ def branch(env: Env, ep: Rollout, ep_seed: int, start: int, seg_len: int, at: in
     if not np.array_equal(new.obs[: b + 1], ep.obs[: b + 1]):
         raise RuntimeError("replaying recorded actions did not reproduce the episode (non-deterministic env)")
     return Rollout(*(np.concatenate([a[start:b], c[b : start + seg_len]]) for a, c in zip(ep, new, strict=True)))
+
+
+def dmc_start(ep: Rollout, seg_len: int, margin: int, h: int, rng: np.random.Generator) -> int:
+    """A segment start whose labeled window does better than the episode's median window (the walker is up
+    and moving there, so a stumble costs it): a twin of a window where nothing goes on is no trap."""
+    win = np.convolve(ep.rewards, np.ones(h), "valid")[margin : len(ep.rewards) - seg_len + margin + 1]  # by start
+    good = np.flatnonzero(win >= np.median(win))
+    return int(rng.choice(good))
 
 
 def metaworld_start(ep: Rollout, margin: int, h: int, k: int, rng: np.random.Generator) -> int | None:

@@ -245,3 +245,16 @@ def test_same_seeds_same_results_whichever_runner(pool, cache, tmp_path):
                              show_progress=False, runner=runner)  # fmt: skip
         outs.append(sorted((r["method"], r["seed"], r["accuracy"], r["pseudo_labels"], r["spearman"]) for r in rows))
     assert outs[0] == outs[1] and len(outs[0]) == 4
+
+
+def test_walker_twins_branch_where_the_original_does_well():
+    from learner.bench.twins import Rollout, dmc_start
+
+    t = 250
+    rewards = np.r_[np.zeros(125), np.ones(125)].astype(np.float32)  # lying for half the episode, then moving
+    ep = Rollout(np.zeros((t, 2), np.float32), np.zeros((t, 1), np.float32), rewards, np.zeros(t, bool))
+    rng = np.random.default_rng(0)
+    starts = np.array([dmc_start(ep, 60, 5, 50, rng) for _ in range(200)])
+    assert (starts >= 0).all() and (starts <= t - 60).all()
+    window = np.array([rewards[s + 5 : s + 55].sum() for s in starts])
+    assert np.median(window) >= 25  # windows in the moving half (median window return here: 25)
