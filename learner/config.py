@@ -73,9 +73,13 @@ class RewardConfig:
 
 #: Reward-learning schedule per env family, (updates, epochs): a fit runs
 #: ``max(updates, ceil(epochs · labels / batch))`` minibatch updates (SURF: ``ceil(reward_update · labels /
-#: batch)``, no early stop). Chosen on the validation pool (pool seed 1, never the test split) from
-#: pebble's held-out accuracy against updates; the curves are in docs/benchmarks.md.
-REWARD_SCHEDULES: dict[str, tuple[int, float]] = {"dmc": (400, 100.0), "metaworld": (400, 100.0)}
+#: batch)`` with reward_update = 200, no early stop). Chosen on the validation pools (pool seed 1, never the
+#: test split) from pebble's held-out accuracy against updates at 50-1000 labels, 5 seeds, with the
+#: benchmark's nets (3 × 64×2, batch 64): the cheapest rule whose mean accuracy over the five budgets is
+#: within 0.002 of the best rule's (docs/benchmarks.md, "The schedule"). Walker: 800/800/800/1563/3125
+#: updates, accuracy still rising at 1000 labels; button-press: 800/.../1563, where 50 labels overfit past
+#: ~400 updates (0.926 at 400, 0.913 at 800, 0.845 at 3200).
+REWARD_SCHEDULES: dict[str, tuple[int, float]] = {"dmc": (800, 200.0), "metaworld": (800, 100.0)}
 
 
 def reward_schedule(family: str) -> tuple[int, float]:
