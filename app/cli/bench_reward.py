@@ -61,7 +61,7 @@ def _apply_sets(cfg, overrides):
 @click.option("--jobs", type=click.IntRange(min=0), default=0, show_default=True,
               help="Worker processes, one torch thread each (0: one per core; 1: in this process).")
 @click.option("--preset", "size", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True,
-              help="Reward nets: cpu (3 × 64×2, batch 64, μ 2) or paper (3 × 256×3, batch 128, μ 4).")
+              help="Reward nets: cpu (3 × 64×2, batch 64, μ 1) or paper (3 × 256×3, batch 128, μ 4).")
 @click.option("--validation", is_flag=True,
               help="Run on the validation pool (pool seed 1), where schedules and thresholds are chosen.")
 @click.option("--time-costs", is_flag=True, help="Also time reward learning at the paper's sizes (3 × 256×3).")

@@ -48,8 +48,9 @@ class BenchConfig:
         reward_hidden_dim=64, reward_hidden_depth=2, reward_batch_size=64))
     """Reward nets: 3 members (paper), 64×2, batch 64 (the paper's 256×3, batch 128 is the size-check tier).
     ``reward_updates`` / ``reward_update_epochs`` 0: the env family's schedule (``config.REWARD_SCHEDULES``)."""
-    semi: SemiConfig = field(default_factory=lambda: SemiConfig(semi_mu=2))
-    """SSL knobs: SURF / STRAPPER defaults, but μ = 2 unlabeled per labeled pair in a minibatch, not 4."""
+    semi: SemiConfig = field(default_factory=lambda: SemiConfig(semi_mu=1))
+    """SSL knobs: SURF / STRAPPER defaults, but μ = 1 unlabeled per labeled pair in a minibatch (SURF's
+    yaml; its README has 4, the size-check tier's) so the main tier fits the machine."""
     pool: PoolConfig | None = None
     """How the generated pool is built; None: ``pool.default_config(env)`` (ignored with a JSONL file)."""
     pool_seed: int = 0

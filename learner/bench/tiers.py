@@ -92,6 +92,9 @@ def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir
         raise ValueError(f"unknown tier {name!r}; choose one of {', '.join(TIERS)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    log = out / "tier.json"
+    # Runs done by earlier calls (``--only`` a few at a time) stay in the log; a rerun replaces its entry.
+    earlier = json.loads(log.read_text())["runs"] if log.exists() else []
     done = []
     for run in TIERS[name]:
         if only and run.name not in only:
@@ -100,5 +103,9 @@ def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir
         rows = run_benchmark(run.env, list(run.labels), list(run.methods), list(run.seeds), out / run.name,
                              tier_config(run), teacher=run.teacher, cache_dir=cache_dir, runner=runner)  # fmt: skip
         done.append({**asdict(run), "fits": len(rows), "wall_s": round(time.perf_counter() - t0, 1)})
-        (out / "tier.json").write_text(json.dumps({"tier": name, "runs": done}, indent=2, default=str))
+        names = {d["name"] for d in done}
+        runs = [r for r in earlier if r["name"] not in names] + done
+        tmp = log.with_name(".tier.json.tmp")
+        tmp.write_text(json.dumps({"tier": name, "runs": runs}, indent=2, default=str))
+        tmp.replace(log)
     return done
