@@ -37,7 +37,9 @@ def test_strapper_under_a_person_reports_pseudo_labels_per_session(tmp_path):
             return rounds or None
 
         (rnd, *_) = wait_for(answered_one_session, 240, every=0.5, what="a pseudo-label round")
-        assert rnd["labels_used"] == 3 and rnd["n_candidates"] == 10 * 3  # unlabeled ratio 10
+        # A session point that finds some answers in refits on those (a slow annotator, a slow machine): the
+        # first round saw 1 to 3 labels, and drew 10 unlabeled pairs per label (the unlabeled ratio).
+        assert 1 <= rnd["labels_used"] <= 3 and rnd["n_candidates"] == 10 * rnd["labels_used"]
         assert 0 <= rnd["n_passed"] <= rnd["n_candidates"]
         if rnd["n_passed"]:
             assert 0.0 <= rnd["accuracy"] <= 1.0  # against the simulator's reward, for the researcher only
