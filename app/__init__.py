@@ -45,9 +45,6 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
     from app.web import annotate, auth, media, research
 
     db.init_app(app, settings.database_url, settings.sqlite_busy_ms)
-    app.extensions["preflab.login_limiter"] = auth.LoginLimiter(
-        settings.login_attempts, settings.login_window_seconds, settings.clock
-    )
 
     @app.before_request
     def _body_caps():
@@ -73,6 +70,8 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
         resp.headers["X-Content-Type-Options"] = "nosniff"
         resp.headers["X-Frame-Options"] = "DENY"
         resp.headers["Referrer-Policy"] = "same-origin"
+        if settings.hsts_seconds > 0:
+            resp.headers["Strict-Transport-Security"] = f"max-age={settings.hsts_seconds}"
         if request.path.startswith("/api/") or request.endpoint in ("auth.login", "research.export"):
             resp.headers.setdefault("Cache-Control", "no-store")
         return resp

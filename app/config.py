@@ -47,13 +47,18 @@ class Settings:
     max_import_bytes: int = 64 * 1024 * 1024
     """Body cap for ``POST /import`` (413 beyond), also the CLI's file cap."""
     login_attempts: int = 5
-    """Bad logins allowed per client address per ``login_window_seconds``; one more gets 429."""
+    """Bad logins allowed per (client address, name) per ``login_window_seconds``; one more gets 429."""
+    login_attempts_per_name: int = 20
+    """Bad logins allowed per name from all addresses together per window (a spread-out guesser)."""
     login_window_seconds: int = 60
     """Sliding window of the login rate limit."""
     session_hours: int = 12
     """Lifetime of a login session."""
     secure_cookies: bool = False
     """Mark the session cookie Secure (set behind TLS: ``PREFLAB_SECURE_COOKIES=1``)."""
+    hsts_seconds: int = 0
+    """Send ``Strict-Transport-Security: max-age=N`` (``PREFLAB_HSTS_SECONDS``; only behind HTTPS, with
+    ``secure_cookies``); 0 sends none."""
     sqlite_busy_ms: int = 20_000
     """SQLite ``busy_timeout``: how long a writer waits for the lock before "database is locked"."""
     clock: Callable[[], datetime] = field(default=utcnow, compare=False)
@@ -77,6 +82,7 @@ class Settings:
         for name, var in (
             ("lease_seconds", "PREFLAB_LEASE_SECONDS"),
             ("labels_wanted", "PREFLAB_LABELS_WANTED"),
+            ("hsts_seconds", "PREFLAB_HSTS_SECONDS"),
         ):
             if env.get(var):
                 values[name] = int(env[var])

@@ -25,7 +25,8 @@ async function api(method, url, body) {
     opts.body = JSON.stringify(body);
   }
   const resp = await fetch(url, opts);
-  if (resp.status === 401) window.location.assign("/login?next=/");
+  // A session that ended (logout elsewhere, expiry) sends the person to log in and back here.
+  if (resp.status === 401) window.location.assign("/login?next=" + encodeURIComponent(location.pathname));
   const data = resp.status === 204 ? null : await resp.json().catch(() => null);
   return { status: resp.status, data };
 }

@@ -12,6 +12,8 @@ async function api(method, url, body, raw) {
   if (body !== undefined && !raw) headers["Content-Type"] = "application/json";
   const resp = await fetch(url, { method, headers, credentials: "same-origin", body: raw ? body : body === undefined ? undefined : JSON.stringify(body) });
   const data = await resp.json().catch(() => null);
+  // A session that ended (logout elsewhere, expiry) sends the person to log in and back here.
+  if (resp.status === 401) window.location.assign("/login?next=" + encodeURIComponent(location.pathname));
   return { status: resp.status, data };
 }
 

@@ -64,7 +64,18 @@ class Annotator(SQLModel, table=True):
     name: str = Field(unique=True, index=True)
     role: str = "annotator"
     password_hash: str = ""  # empty: cannot log in (e.g. a name that only arrived by import)
+    session_version: int = 0  # in every session cookie; bumped at logout, so older cookies stop working
     created_at: datetime = Field(default_factory=utcnow)
+
+
+class LoginFailure(SQLModel, table=True):
+    """One bad login, counted per key (``ip|name`` and ``name``) by every web process (RELIABILITY 26)."""
+
+    __tablename__ = "login_failures"
+
+    id: int | None = Field(default=None, primary_key=True)
+    key: str = Field(index=True)
+    at: datetime = Field(default_factory=utcnow, index=True)
 
 
 class Pair(SQLModel, table=True):

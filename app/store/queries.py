@@ -108,7 +108,7 @@ def submit_label(
         .where(
             Pair.id == pair_id,
             Pair.labels_count < Pair.labels_wanted,
-            or_(Pair.reserved_by == annotator_id, _free(now)),
+            Pair.reserved_by == annotator_id,  # only the holder of the reservation (RELIABILITY 28)
         )
         .values(labels_count=Pair.labels_count + 1, reserved_by=None, reserved_until=None)
     ).rowcount
@@ -116,7 +116,7 @@ def submit_label(
         session.refresh(pair)
         if pair.labels_count >= pair.labels_wanted:
             raise QueueError(409, "pair already has all its labels")
-        raise QueueError(409, "pair is reserved by another annotator")
+        raise QueueError(409, "this pair is not reserved for you: ask for the next pair")
     label = Label(
         pair_id=pair_id,
         annotator_id=annotator_id,
@@ -134,7 +134,8 @@ def submit_label(
 
 
 def _response_ms(pair: Pair, annotator_id: int, now: datetime, client_ms: int | None) -> int | None:
-    """Time from showing to answering: the page's own measure, capped by the server's (preloading)."""
+    """Time from showing to answering: the server's measure from the reservation; the page's own (from
+    when the clips played) only when it is within the server's."""
     server_ms = None
     if pair.reserved_by == annotator_id and pair.shown_at is not None:
         server_ms = max(0, int((now - pair.shown_at).total_seconds() * 1000))

@@ -61,13 +61,17 @@ def create_run(
     """Add a run in status ``created`` (the supervisor starts it once it is set to ``running``)."""
     if teacher not in TEACHERS:
         raise QueueError(400, f"teacher must be one of {', '.join(TEACHERS)}")
+    try:
+        config_json = json.dumps(config, sort_keys=True, allow_nan=False)
+    except ValueError as exc:
+        raise QueueError(400, "config must not hold NaN or Infinity") from exc
     run = Run(
         id=run_id or uuid.uuid4().hex[:12],
         env=env,
         method=method,
         teacher=teacher,
         budget=budget,
-        config_json=json.dumps(config, sort_keys=True),
+        config_json=config_json,
         created_at=now,
         updated_at=now,
     )

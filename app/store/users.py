@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import re
 import secrets
 
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlmodel import Session
 from werkzeug.security import check_password_hash, generate_password_hash
 
@@ -28,9 +29,21 @@ def create_user(s: Session, name: str, role: str) -> str:
     return password
 
 
+@functools.cache
+def _dummy_hash() -> str:
+    return generate_password_hash(secrets.token_urlsafe(12))
+
+
 def check_login(s: Session, name: str, password: str) -> Annotator | None:
-    """The account if ``password`` is right, else None."""
+    """The account if ``password`` is right, else None; an unknown name costs one hash check too, so the
+    answer's timing does not tell which names exist (RELIABILITY 26)."""
     user = s.exec(select(Annotator).where(Annotator.name == name)).scalar_one_or_none()
-    if user is None or not user.password_hash or not check_password_hash(user.password_hash, password):
-        return None
-    return user
+    stored = user.password_hash if user is not None and user.password_hash else _dummy_hash()
+    ok = check_password_hash(stored, password)
+    return user if ok and user is not None and user.password_hash else None
+
+
+def end_sessions(s: Session, annotator_id: int) -> None:
+    """Invalidate every session cookie of this account (logout, password change)."""
+    s.exec(update(Annotator).where(Annotator.id == annotator_id)
+           .values(session_version=Annotator.session_version + 1))  # fmt: skip

@@ -8,6 +8,10 @@ from app.config import Settings, iso_z
 from app.store import db, queries
 from app.store.models import Pair
 from app.web.auth import current_user
+from app.web.inputs import int_in, json_body
+
+#: Longest answer time stored (a day); the server's own measure caps the page's anyway.
+MAX_RESPONSE_MS = 86_400_000
 
 bp = Blueprint("annotate", __name__)
 
@@ -20,13 +24,6 @@ def _me() -> int:
     user = current_user()
     assert user is not None and user.id is not None  # the login guard ran first
     return user.id
-
-
-def _json_body() -> dict:
-    body = request.get_json(silent=True)
-    if not isinstance(body, dict):
-        abort(400, "body must be a JSON object")
-    return body
 
 
 def _clip_urls(pair: Pair, side: str) -> dict[str, str | None]:
@@ -71,13 +68,13 @@ def next_pair():
 def label(pair_id: str):
     """Store my answer: 201 once committed; 400 bad choice, 404 unknown pair, 409 repeat/reserved."""
     s = _settings()
-    body = _json_body()
+    body = json_body()
     choice = body.get("choice")
     client_ms = body.get("response_ms")
     if not isinstance(choice, str):
         abort(400, "choice must be a string")
-    if client_ms is not None and (not isinstance(client_ms, int) or isinstance(client_ms, bool)):
-        abort(400, "response_ms must be an integer")
+    if client_ms is not None:
+        client_ms = int_in(client_ms, "response_ms", 0, MAX_RESPONSE_MS)
     try:
         saved = db.write(queries.submit_label, pair_id, _me(), choice, s.clock(), client_ms)
     except queries.QueueError as exc:

@@ -1,8 +1,10 @@
 """Blueprint: login and logout, roles, CSRF and the login rate limit.
 
-Every route needs a login except ``ALLOW_ANONYMOUS``; every state-changing request needs the session's
+Every route needs a login except ``ALLOW_ANONYMOUS`` (401 for the API when nobody is logged in, before
+any CSRF check, so an expired session reads as one); every state-changing request needs the session's
 CSRF token as the ``csrf_token`` form field or the ``X-CSRFToken`` header; bad logins are rate-limited
-per client address.
+per (address, name) and per name in the database (``app.store.login_limit``). A session cookie carries
+the account's ``session_version``: logout bumps it, which ends every session of the account.
 """
 
 from __future__ import annotations
@@ -10,48 +12,22 @@ from __future__ import annotations
 import functools
 import hmac
 import secrets
-import threading
-from collections import defaultdict, deque
-from collections.abc import Callable
-from datetime import datetime, timedelta
+import unicodedata
+from urllib.parse import unquote, urlsplit
 
 from flask import Blueprint, abort, current_app, g, redirect, render_template, request, session, url_for
 from sqlalchemy import update
 from sqlmodel import Session
 
-from app.store import db
+from app.config import Settings
+from app.store import db, login_limit
 from app.store.models import Annotator, Pair
-from app.store.users import check_login
+from app.store.users import check_login, end_sessions
 
 bp = Blueprint("auth", __name__)
 
 ALLOW_ANONYMOUS = {"auth.login", "healthz", "static"}
 UNSAFE_METHODS = {"POST", "PUT", "PATCH", "DELETE"}
-
-
-class LoginLimiter:
-    """Counts bad logins per key in a sliding window; thread-safe, in memory (one server process)."""
-
-    def __init__(self, max_failures: int, window_s: int, clock: Callable[[], datetime]):
-        self.max_failures, self.window, self.clock = max_failures, timedelta(seconds=window_s), clock
-        self._fails: dict[str, deque[datetime]] = defaultdict(deque)
-        self._lock = threading.Lock()
-
-    def _recent(self, key: str) -> deque[datetime]:
-        q, cutoff = self._fails[key], self.clock() - self.window
-        while q and q[0] <= cutoff:
-            q.popleft()
-        return q
-
-    def blocked(self, key: str) -> bool:
-        """True when ``key`` has used up its bad logins in the window."""
-        with self._lock:
-            return len(self._recent(key)) >= self.max_failures
-
-    def failed(self, key: str) -> None:
-        """Record one bad login."""
-        with self._lock:
-            self._recent(key).append(self.clock())
 
 
 # ---- the logged-in account ------------------------------------------------------------------
@@ -61,7 +37,9 @@ def current_user() -> Annotator | None:
     """The logged-in account of this request (loaded once), or None."""
     if "user" not in g:
         uid = session.get("uid")
-        g.user = db.session().get(Annotator, uid) if uid is not None else None
+        user = db.session().get(Annotator, uid) if uid is not None else None
+        # A cookie from before the account's last logout carries an older version: nobody is logged in.
+        g.user = user if user is not None and session.get("sv") == user.session_version else None
     return g.user
 
 
@@ -82,15 +60,16 @@ def _csrf_ok() -> bool:
 
 
 def guard() -> object | None:
-    """``before_request``: CSRF on unsafe methods, then login for everything not allow-listed."""
+    """``before_request``: login for everything not allow-listed (RELIABILITY 25), then CSRF on unsafe
+    methods."""
+    if request.endpoint not in ALLOW_ANONYMOUS and current_user() is None:
+        wants_page = request.method == "GET" and not request.path.startswith(("/api/", "/media/", "/export"))
+        if wants_page and request.endpoint is not None:
+            return redirect(url_for("auth.login", next=request.full_path.rstrip("?")))
+        abort(401, "login required")
     if request.method in UNSAFE_METHODS and not _csrf_ok():
         abort(400, "missing or bad CSRF token")
-    if request.endpoint in ALLOW_ANONYMOUS or current_user() is not None:
-        return None
-    wants_page = request.method == "GET" and not request.path.startswith(("/api/", "/media/", "/export"))
-    if wants_page and request.endpoint is not None:
-        return redirect(url_for("auth.login", next=request.path))
-    abort(401, "login required")
+    return None
 
 
 def role_required(role: str):
@@ -114,6 +93,21 @@ def role_required(role: str):
 # ---- views ---------------------------------------------------------------------------------------
 
 
+def safe_next(target: str) -> str | None:
+    """``target`` if it is a path on this site (RELIABILITY 23), else None: no scheme or host, no
+    backslash or control character, before or after percent-decoding (browsers drop tabs, so
+    ``/<tab>/evil.com`` would become ``//evil.com``)."""
+    for text in (target, unquote(target)):
+        if not text.startswith("/") or text.startswith("//") or "\\" in text:
+            return None
+        if any(unicodedata.category(ch) in ("Cc", "Cf", "Zl", "Zp") for ch in text):
+            return None
+        parts = urlsplit(text)
+        if parts.scheme or parts.netloc:
+            return None
+    return target
+
+
 def _home(user: Annotator) -> str:
     return url_for("research.dashboard") if user.role == "researcher" else url_for("annotate.page")
 
@@ -121,33 +115,41 @@ def _home(user: Annotator) -> str:
 @bp.route("/login", methods=["GET", "POST"])
 def login():
     """The login form; a good login starts a fresh session."""
+    nxt = request.values.get("next", "")
     if request.method == "GET":
-        return render_template("auth/login.html", error=None, next=request.args.get("next", ""))
-    limiter: LoginLimiter = current_app.extensions["preflab.login_limiter"]
-    key = request.remote_addr or "?"
-    if limiter.blocked(key):
-        abort(429, "too many bad logins; wait a minute")
-    name, password = request.form.get("username", ""), request.form.get("password", "")
-    user = check_login(db.session(), name, password)
+        return render_template("auth/login.html", error=None, next=safe_next(nxt) or "")
+    cfg: Settings = current_app.config["PREFLAB"]
+    address, name = request.remote_addr or "?", request.form.get("username", "")[:128]
+    now = cfg.clock()
+    if login_limit.blocked(db.session(), address, name, now, cfg.login_window_seconds, cfg.login_attempts,
+                           cfg.login_attempts_per_name):  # fmt: skip
+        minutes = max(1, round(cfg.login_window_seconds / 60))
+        error = f"Too many bad logins for this name; wait {minutes} minute{'s' * (minutes > 1)} and try again."
+        return render_template("auth/login.html", error=error, next=safe_next(nxt) or ""), 429
+    user = check_login(db.session(), name, request.form.get("password", ""))
     if user is None:
-        limiter.failed(key)
-        return render_template("auth/login.html", error="Wrong name or password.", next=""), 401
+        db.write(login_limit.record_failure, address, name, now, cfg.login_window_seconds)
+        return render_template("auth/login.html", error="Wrong name or password.", next=safe_next(nxt) or ""), 401
     session.clear()  # fresh session at login: no fixation, a new CSRF token
     session.permanent = True
-    session["uid"] = user.id
+    session["uid"], session["sv"] = user.id, user.session_version
     csrf_token()
-    nxt = request.form.get("next", "")
-    return redirect(nxt if nxt.startswith("/") and not nxt.startswith("//") else _home(user))
+    return redirect(safe_next(nxt) or _home(user))
 
 
 @bp.post("/logout")
 def logout():
-    """End the session and give back any pair held for this account."""
+    """End every session of this account (the cookie's version is outdated) and give back its pairs."""
     user = current_user()
     if user is not None:
-        db.write(_release_all, user.id)
+        db.write(_logout, user.id)
     session.clear()
     return redirect(url_for("auth.login"))
+
+
+def _logout(s: Session, annotator_id: int) -> None:
+    end_sessions(s, annotator_id)
+    _release_all(s, annotator_id)
 
 
 def _release_all(s: Session, annotator_id: int) -> None:

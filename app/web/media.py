@@ -33,4 +33,8 @@ def clip(name: str):
     media_dir = current_app.config["PREFLAB"].media_dir
     if media_path(media_dir, name) is None:
         abort(404, "no such clip")
-    return send_from_directory(media_dir, name, conditional=True, max_age=3600)
+    resp = send_from_directory(media_dir, name, conditional=True, max_age=3600)
+    # Clips need a login: the browser may keep them, a shared cache must not (RELIABILITY 31).
+    resp.cache_control.public = False
+    resp.cache_control.private = True
+    return resp

@@ -20,8 +20,13 @@ from app.store.datasets import ImportFailed, export_lines, import_jsonl
 from app.store.models import LABEL_SOURCES
 from app.store.queries import QueueError
 from app.web import auth
+from app.web.inputs import float_in, int_arg, int_in, json_body
+from learner.names import ENV_NAMES, LOOP_METHODS
 
 bp = Blueprint("research", __name__)
+
+#: Largest label budget a run may ask for.
+MAX_BUDGET = 1_000_000
 
 
 @bp.before_request
@@ -33,13 +38,6 @@ def _researchers_only():
 
 def _settings() -> Settings:
     return current_app.config["PREFLAB"]
-
-
-def _body() -> dict:
-    body = request.get_json(silent=True)
-    if not isinstance(body, dict):
-        abort(400, "body must be a JSON object")
-    return body
 
 
 def _refused(exc: QueueError):
@@ -61,13 +59,15 @@ def list_runs():
 @bp.post("/api/runs")
 def create_run():
     """Add a run in status ``created``: ``{"env", "method", "teacher", "budget", "config"}``."""
-    body = _body()
+    body = json_body()
     env, method = body.get("env"), body.get("method")
-    budget, config = body.get("budget", 0), body.get("config", {})
-    if not (isinstance(env, str) and env and isinstance(method, str) and method):
-        abort(400, "env and method are required strings")
-    if not isinstance(budget, int) or isinstance(budget, bool) or budget < 0 or not isinstance(config, dict):
-        abort(400, "budget must be a non-negative integer and config an object")
+    budget, config = int_in(body.get("budget", 0), "budget", 0, MAX_BUDGET), body.get("config", {})
+    if env not in ENV_NAMES:
+        abort(400, f"env must be one of {', '.join(ENV_NAMES)}")
+    if method not in LOOP_METHODS:
+        abort(400, f"method must be one of {', '.join(LOOP_METHODS)}")
+    if not isinstance(config, dict):
+        abort(400, "config must be an object")
     try:
         run = db.write(
             runs.create_run, env, method, body.get("teacher", "human"), budget, config, _settings().clock()
@@ -92,10 +92,10 @@ def run_action(run_id: str, action: str):
 @bp.put("/api/runs/<run_id>/teacher")
 def run_teacher(run_id: str):
     """Switch the teacher: ``{"teacher": "human|oracle|mixed", "audit_fraction": 0.1}``."""
-    body = _body()
+    body = json_body()
     teacher, fraction = body.get("teacher"), body.get("audit_fraction")
-    if fraction is not None and (not isinstance(fraction, int | float) or isinstance(fraction, bool)):
-        abort(400, "audit_fraction must be a number")
+    if fraction is not None:
+        fraction = float_in(fraction, "audit_fraction", 0.0, 1.0)
     if not isinstance(teacher, str):
         abort(400, "teacher must be a string")
     try:
@@ -108,7 +108,7 @@ def run_teacher(run_id: str):
 @bp.get("/api/runs/<run_id>/metrics")
 def run_metrics(run_id: str):
     """Learning-curve points after ``?after=<id>``."""
-    after = request.args.get("after", 0, type=int)
+    after = int_arg("after", 0, 2**62, 0)
     return jsonify(runs.metrics_after(db.session(), run_id, after))
 
 
@@ -127,7 +127,7 @@ def run_agreement():
 @bp.post("/api/users")
 def add_user():
     """Create an account ``{"name", "role"}``; the answer carries its password, once."""
-    body = _body()
+    body = json_body()
     name, role = body.get("name"), body.get("role", "annotator")
     if not isinstance(name, str) or not isinstance(role, str):
         abort(400, "name and role must be strings")

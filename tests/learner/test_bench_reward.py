@@ -258,3 +258,36 @@ def test_walker_twins_branch_where_the_original_does_well():
     assert (starts >= 0).all() and (starts <= t - 60).all()
     window = np.array([rewards[s + 5 : s + 55].sum() for s in starts])
     assert np.median(window) >= 25  # windows in the moving half (median window return here: 25)
+
+
+def test_a_stopped_sweep_resumes_from_its_journal_and_refuses_another_pool(pool, cache, tmp_path):
+    from learner.bench.fit_log import JOURNAL
+    from learner.bench.reward import run_benchmark
+    from learner.bench.runner import Serial
+
+    class Counting(Serial):
+        def run(self, tasks):
+            tasks = list(tasks)
+            self.keys = [k for k, _, _ in tasks]
+            return super().run(tasks)
+
+    def sweep(out, runner, labels=(10, 20), cfg=QUICK):
+        return run_benchmark(ENV, list(labels), ["pebble", "pl"], [0], out, cfg, cache_dir=cache,
+                             show_progress=False, runner=runner)  # fmt: skip
+
+    full = sweep(tmp_path / "full", Serial())
+    out = tmp_path / "stopped"
+    sweep(out, Serial(), labels=(10,))  # "stopped" after the 10-label fits
+    lines = (out / JOURNAL).read_text().splitlines()
+    assert len(lines) == 1 + 2  # fingerprint, then one line per finished fit
+    (out / JOURNAL).write_text("\n".join(lines) + '\n{"key": [20, 0, "pebble"], "res')  # a torn last write
+    again = Counting()
+    rows = sweep(out, again)
+    assert again.keys == [(20, 0, "pebble"), (20, 0, "pl")]  # only what was not finished
+    key = lambda r: (r["labels"], r["method"])  # noqa: E731
+    assert sorted(map(key, rows)) == sorted(map(key, full))
+    assert [r["accuracy"] for r in sorted(rows, key=key)] == [r["accuracy"] for r in sorted(full, key=key)]
+    assert len(_rows(out / "results.csv")) == 4 and len((out / JOURNAL).read_text().splitlines()) == 1 + 4
+    with pytest.raises(ValueError, match="another pool, config or teacher"):
+        sweep(out, Serial(), cfg=replace(QUICK, eval_pairs=QUICK.eval_pairs + 1))
+    assert len((out / JOURNAL).read_text().splitlines()) == 1 + 4  # refused: changed nothing

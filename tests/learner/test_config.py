@@ -51,3 +51,13 @@ def test_unknown_preset_and_env():
         preset("gpu", "walker_walk")
     with pytest.raises(ValueError, match="unknown env"):
         preset("cpu", "hopper_hop")
+
+
+def test_light_name_lists_match_the_registries():
+    from learner.envs import ENVS
+    from learner.loop import METHODS as LOOP
+    from learner.names import ENV_NAMES, LOOP_METHODS
+    from learner.semi import METHODS
+
+    assert ENV_NAMES == tuple(ENVS)
+    assert LOOP_METHODS == LOOP and set(LOOP_METHODS) == set(METHODS) | {"sac"}
