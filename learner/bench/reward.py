@@ -24,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from learner.bench.fit_log import FitLog, fingerprint
 from learner.bench.pairs_jsonl import read_pairs
 from learner.bench.pool import PoolConfig, default_config, get_pool
 from learner.bench.runner import Runner, make_runner
@@ -223,7 +224,8 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
                   cfg: BenchConfig = BenchConfig(), pool_file: str | Path | None = None, teacher: str = "oracle",
                   cache_dir: str | Path | None = None, show_progress: bool = True,
                   runner: Runner | None = None) -> list[dict]:  # fmt: skip
-    """Every method × budget × seed through ``runner``; writes the report (``learner/bench/report.py``)."""
+    """Every method × budget × seed through ``runner``; writes the report (``learner/bench/report.py``).
+    Each finished fit is journaled in ``out/fits.jsonl``: the same call again runs only the missing ones."""
     from tqdm import tqdm
 
     from learner.bench.report import write_outputs
@@ -237,6 +239,7 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
     if pool_file is not None:
         pairs, _, file_env = read_pairs(pool_file)  # validates every line before any fit
         env = env or file_env
+        data: tuple[list | None, str | Path | None] = (None, pool_file)
         about = f"file {pool_file} ({len(pairs)} pairs, margin {cfg.margin})"
         source = Source(env, 0, None, None, str(pool_file))
     else:
@@ -249,20 +252,25 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
                  f"{len(pool)} segments of {pool.obs.shape[1]} steps, margin {pool.margin}, "
                  f"{len(pool.trap_pairs)} twins)")  # fmt: skip
         source = Source(env, cfg.pool_seed, pool_cfg, None if cache_dir is None else str(cache_dir), None)
+        data = ([pool.obs, pool.actions, pool.rewards, pool.group, pool.trap_pairs], None)
     cfg = family_config(env, cfg)
+    log = FitLog(out, fingerprint(*data, {"config": asdict(cfg), "teacher": teacher}))
     # Budget-major, then seed: consecutive tasks share a split (each worker caches the last one).
     keys = [(n, s, m) for n in labels for s in seeds for m in methods]
-    tasks = [((n, s, m), fit_task, (source, m, n, s, cfg, teacher)) for n, s, m in keys]
-    rows: list[dict] = []
-    curve: list[dict] = []
+    # Fits in the journal (an earlier, stopped run of this command) are not run again.
+    tasks = [((n, s, m), fit_task, (source, m, n, s, cfg, teacher)) for n, s, m in keys if (n, s, m) not in log.done]
+    rows = [log.done[k]["row"] for k in keys if k in log.done]
+    curve = [c for k in keys if k in log.done for c in log.done[k]["curve"]]
     failures: list[str] = []
     runner = runner or make_runner(0)
-    with tqdm(total=len(tasks), desc="fits", unit="fit", disable=not show_progress) as bar:
+    with tqdm(total=len(keys), initial=len(keys) - len(tasks), desc="fits", unit="fit",
+              disable=not show_progress) as bar:  # fmt: skip
         for (n, s, m), result in runner.run(tasks):
             if isinstance(result, Exception):
                 failures.append(f"{m} at {n} labels, seed {s}: {type(result).__name__}: {result}")
                 bar.write(f"failed: {failures[-1]}")
             else:
+                log.add((n, s, m), result)
                 rows.append(result["row"])
                 curve += result["curve"]
                 bar.set_postfix_str(f"{m}@{n} s{s} acc {result['row']['accuracy']:.3f}")
