@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import timedelta
 from pathlib import Path
 
-from flask import Flask, jsonify, request
+from flask import Flask, jsonify, render_template, request
 from werkzeug.exceptions import HTTPException
 
 from app.config import Settings
@@ -61,8 +61,14 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
         return jsonify({"ok": True})
 
     @app.errorhandler(HTTPException)
-    def _json_error(exc: HTTPException):
-        return jsonify({"error": exc.description or exc.name}), exc.code
+    def _error(exc: HTTPException):
+        message = exc.description or exc.name
+        # A person who opens a page gets a page (e.g. an annotator on /research); scripts get JSON.
+        wants_page = request.method == "GET" and not request.path.startswith(("/api/", "/media/", "/export"))
+        prefers_html = request.accept_mimetypes.best_match(["application/json", "text/html"]) == "text/html"
+        if wants_page and prefers_html and exc.code in (403, 404):
+            return render_template("error.html", code=exc.code, name=exc.name, message=message), exc.code
+        return jsonify({"error": message}), exc.code
 
     @app.after_request
     def _security_headers(resp):

@@ -32,7 +32,9 @@ async function loadRuns() {
   if (status !== 200) return;
   const body = $("runs").tBodies[0];
   body.replaceChildren(...data.map(runRow));
-  if (!selected && data.length) selectRun(data[0].run_id);
+  // Open on the run that is training (the newest of them), else the newest run.
+  const running = data.find((r) => r.status === "running");
+  if (!selected && data.length) selectRun((running || data[0]).run_id);
 }
 
 function runRow(run) {

@@ -189,3 +189,12 @@ def test_31_hsts_when_configured(tmp_path):
     r = app.test_client().get("/healthz")
     assert r.headers["Strict-Transport-Security"] == "max-age=31536000"
     app.extensions["preflab.engine"].dispose()
+
+
+def test_an_annotator_opening_the_dashboard_gets_an_html_403_page(client_as):
+    c = client_as("annotator")
+    page = c.get("/research", headers={"Accept": "text/html,application/xhtml+xml,*/*;q=0.8"})  # a browser
+    assert page.status_code == 403 and page.mimetype == "text/html"
+    assert b"403" in page.data and b"researchers only" in page.data and b"Back to labeling" in page.data
+    script = c.get("/research", headers={"Accept": "application/json"})
+    assert script.status_code == 403 and script.get_json() == {"error": "researchers only"}
