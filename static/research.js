@@ -172,7 +172,9 @@ function showAgreement(a) {
   $("agreement").tBodies[0].replaceChildren(...a.annotators.map((r) => {
     const tr = document.createElement("tr");
     tr.append(cell(r.annotator), cell(r.labels), cell(pct(r.peer_agreement)),
-      cell(`${pct(r.oracle_agreement)} (${r.oracle_checked})`));
+      cell(`${pct(r.oracle_agreement)} (${r.oracle_checked})`),
+      cell(r.median_response_ms === null ? "—" : `${(r.median_response_ms / 1000).toFixed(1)} s`),
+      cell(pct(r.skip_rate)), cell(pct(r.left_rate)));
     return tr;
   }));
 }

@@ -1,12 +1,16 @@
 """Inter-annotator agreement and agreement with the oracle, computed from label rows.
 
-Pure functions over ``(pair_id, who, source, choice)`` tuples; ``skip`` answers carry no preference and
-are left out. The chance-corrected score is Fleiss-style: ``(P_o - P_e) / (1 - P_e)`` with ``P_o`` the
+Pure functions over ``(pair_id, who, source, choice[, swapped, response_ms])`` tuples; ``skip`` answers
+carry no preference and are left out of agreement (they count in each person's skip rate). Each person's
+pace (median response time), skip rate and left-press rate (how often they pressed the clip shown on the
+left, among left/right answers: sides are shown in random order, so 0.5 means no position bias) come
+from the same rows. The chance-corrected score is Fleiss-style: ``(P_o - P_e) / (1 - P_e)`` with ``P_o`` the
 share of agreeing annotator pairs on the same segment pair and ``P_e`` from the overall choice shares.
 """
 
 from __future__ import annotations
 
+import statistics
 from collections import Counter, defaultdict
 from collections.abc import Iterable
 from itertools import combinations
@@ -19,11 +23,22 @@ from app.store.models import Annotator, Label, Pair
 PREFERENCES = ("left", "right", "equal")
 
 
-def agreement(rows: Iterable[tuple[str, str, str, str]]) -> dict:
+def agreement(rows: Iterable[tuple]) -> dict:
     """Summary for the dashboard: overall pairwise agreement, kappa, and per-annotator rates."""
     humans: dict[str, dict[str, str]] = defaultdict(dict)  # pair -> who -> choice
     oracle: dict[str, str] = {}
-    for pair_id, who, source, choice in rows:
+    habits: dict[str, Counter] = defaultdict(Counter)
+    times: dict[str, list[int]] = defaultdict(list)
+    for pair_id, who, source, choice, *extra in rows:
+        swapped, response_ms = (extra + [None, None])[:2]
+        if source != "oracle":
+            habits[who]["answers"] += 1
+            habits[who]["skips"] += choice == "skip"
+            if choice in ("left", "right") and swapped is not None:
+                habits[who]["sided"] += 1
+                habits[who]["pressed_left"] += (choice == "left") != bool(swapped)
+            if response_ms is not None:
+                times[who].append(response_ms)
         if choice not in PREFERENCES:
             continue
         if source == "oracle":
@@ -61,21 +76,23 @@ def agreement(rows: Iterable[tuple[str, str, str, str]]) -> dict:
         "annotators": [
             {
                 "annotator": who,
-                "labels": c["labels"],
-                "peer_agreement": c["peer_agree"] / c["peer_n"] if c["peer_n"] else None,
-                "oracle_agreement": c["oracle_agree"] / c["oracle_n"] if c["oracle_n"] else None,
-                "oracle_checked": c["oracle_n"],
+                "labels": per[who]["labels"],
+                "peer_agreement": per[who]["peer_agree"] / per[who]["peer_n"] if per[who]["peer_n"] else None,
+                "oracle_agreement": per[who]["oracle_agree"] / per[who]["oracle_n"] if per[who]["oracle_n"] else None,
+                "oracle_checked": per[who]["oracle_n"],
+                "skip_rate": h["skips"] / h["answers"] if h["answers"] else None,
+                "left_rate": h["pressed_left"] / h["sided"] if h["sided"] else None,
+                "median_response_ms": statistics.median(times[who]) if times[who] else None,
             }
-            for who, c in sorted(per.items())
+            for who, h in sorted(habits.items())
         ],
     }
 
 
-def label_rows(s: Session, run_id: str | None = None) -> list[tuple[str, str, str, str]]:
-    """``(pair_id, who, source, choice)`` of every label (of one run, if given)."""
-    stmt = select(Label.pair_id, Annotator.name, Label.source, Label.choice).outerjoin(
-        Annotator, Annotator.id == Label.annotator_id
-    )
+def label_rows(s: Session, run_id: str | None = None) -> list[tuple]:
+    """``(pair_id, who, source, choice, swapped, response_ms)`` of every label (of one run, if given)."""
+    stmt = select(Label.pair_id, Annotator.name, Label.source, Label.choice, Label.swapped,
+                  Label.response_ms).outerjoin(Annotator, Annotator.id == Label.annotator_id)  # fmt: skip
     if run_id:
         stmt = stmt.join(Pair, Pair.id == Label.pair_id).where(Pair.run_id == run_id)
-    return [(p, name or "oracle", src, ch) for p, name, src, ch in s.exec(stmt)]
+    return [(p, name or "oracle", src, ch, sw, ms) for p, name, src, ch, sw, ms in s.exec(stmt)]

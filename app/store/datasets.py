@@ -94,6 +94,8 @@ def export_records(s: Session, run_id: str | None = None, source: str | None = N
         }
         if label.response_ms is not None:
             rec["response_ms"] = label.response_ms
+        if label.source == "human" and label.swapped is not None:
+            rec["swapped"] = bool(label.swapped)  # left/right stay the learner's order either way
         if pair.tags:
             rec["tags"] = list(pair.tags)
         if pair.meta:
@@ -235,6 +237,7 @@ def store_records(s: Session, records: list[Record]) -> ImportResult:
                 oracle_spec=None if uid else rec.annotator,
                 created_at=rec.created_at,
                 response_ms=rec.response_ms,
+                swapped=rec.swapped,
             )
         )
         if rec.source == "human":

@@ -139,6 +139,7 @@ class Label(SQLModel, table=True):
     choice: str
     created_at: datetime = Field(default_factory=utcnow, index=True)
     response_ms: int | None = None
+    swapped: bool | None = None  # human labels: the learner's right clip was shown on the left (choice is mapped back)
 
 
 class Metric(SQLModel, table=True):

@@ -8,6 +8,8 @@ with ``FOR UPDATE SKIP LOCKED``.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
@@ -82,6 +84,17 @@ def claim_next(
     return None
 
 
+def shown_swapped(seed: str, annotator_id: int, pair_id: str) -> bool:
+    """Whether ``annotator_id`` sees ``pair_id`` with its sides swapped: a keyed draw (``seed``, e.g. the
+    app's secret), fair, independent per (annotator, pair), the same every time it is asked, unpredictable
+    to the annotator. Position bias then shows up as a left-press rate away from 0.5, and cancels out."""
+    digest = hmac.new(seed.encode(), f"{annotator_id}:{pair_id}".encode(), hashlib.sha256).digest()
+    return bool(digest[0] & 1)
+
+
+SWAP_CHOICE = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
+
+
 def submit_label(
     session: Session,
     pair_id: str,
@@ -89,8 +102,12 @@ def submit_label(
     choice: str,
     now: datetime,
     client_ms: int | None = None,
+    swapped: bool = False,
 ) -> Label:
-    """Store ``annotator_id``'s answer; raise ``QueueError`` (404/409/400) and write nothing if refused."""
+    """Store ``annotator_id``'s answer; raise ``QueueError`` (404/409/400) and write nothing if refused.
+
+    ``choice`` is what the person pressed on the page; with ``swapped`` it is mapped back to the
+    learner's order here, once (RELIABILITY 29), and the label records ``swapped``."""
     if choice not in CHOICES:
         raise QueueError(400, f"choice must be one of {', '.join(CHOICES)}")
     pair = session.get(Pair, pair_id)
@@ -121,9 +138,10 @@ def submit_label(
         pair_id=pair_id,
         annotator_id=annotator_id,
         source="human",
-        choice=choice,
+        choice=SWAP_CHOICE[choice] if swapped else choice,
         created_at=now,
         response_ms=response_ms,
+        swapped=swapped,
     )
     session.add(label)
     try:

@@ -53,6 +53,7 @@ class Record:
     annotator: str
     created_at: datetime
     response_ms: int | None = None
+    swapped: bool | None = None
     tags: list[str] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
 
@@ -74,6 +75,8 @@ def _matrix(side: dict, key: str, rows: int, cols: int, where: str) -> np.ndarra
         raise LineError(f"{where}.{key} has shape {list(arr.shape)}, expected {list(want)}")
     if not np.isfinite(arr).all():
         raise LineError(f"{where}.{key} holds a non-finite number")
+    if (np.abs(arr) > np.finfo(np.float32).max).any():  # stored as float32: 1e39 would become inf
+        raise LineError(f"{where}.{key} holds a number beyond float32's range (±3.4e38)")
     return arr.astype(np.float32)
 
 
@@ -134,6 +137,9 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
     rms = obj.get("response_ms")
     if rms is not None and (not isinstance(rms, int) or isinstance(rms, bool) or rms < 0):
         raise LineError("response_ms must be a non-negative integer")
+    swapped = obj.get("swapped")
+    if swapped is not None and not isinstance(swapped, bool):
+        raise LineError("swapped must be true or false")
     tags = obj.get("tags", [])
     if not isinstance(tags, list) or not all(isinstance(t, str) for t in tags):
         raise LineError("tags must be a list of strings")
@@ -152,6 +158,7 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
         annotator=who,
         created_at=_timestamp(obj.get("created_at")),
         response_ms=rms,
+        swapped=swapped,
         tags=tags,
         meta=meta,
     )

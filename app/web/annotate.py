@@ -34,12 +34,19 @@ def _clip_urls(pair: Pair, side: str) -> dict[str, str | None]:
     }
 
 
-def pair_public(pair: Pair, fps: int) -> dict:
-    """What an annotator may see of a pair: clips and timing, never rewards or metadata."""
+def _swapped(pair_id: str) -> bool:
+    return queries.shown_swapped(_settings().secret_key, _me(), pair_id)
+
+
+def pair_public(pair: Pair, fps: int, swapped: bool = False) -> dict:
+    """What an annotator may see of a pair: clips (in the order shown to them) and timing, never
+    rewards, metadata or whether the sides were swapped."""
+    shown_left, shown_right = ("right", "left") if swapped else ("left", "right")
+    left, right = _clip_urls(pair, shown_left), _clip_urls(pair, shown_right)
     return {
         "pair_id": pair.id,
-        **_clip_urls(pair, "left"),
-        **_clip_urls(pair, "right"),
+        "left_url": left[f"{shown_left}_url"], "left_webm_url": left[f"{shown_left}_webm_url"],
+        "right_url": right[f"{shown_right}_url"], "right_webm_url": right[f"{shown_right}_webm_url"],
         "segment_length": pair.segment_length,
         "fps": pair.fps or fps,
         "reserved_until": iso_z(pair.reserved_until) if pair.reserved_until else None,
@@ -61,7 +68,7 @@ def next_pair():
     pair = db.write(queries.claim_next, _me(), s.clock(), s.lease_seconds, exclude)
     if pair is None:
         return "", 204
-    return jsonify(pair_public(pair, s.clip_fps))
+    return jsonify(pair_public(pair, s.clip_fps, _swapped(pair.id)))
 
 
 @bp.post("/api/pairs/<pair_id>/label")
@@ -76,10 +83,11 @@ def label(pair_id: str):
     if client_ms is not None:
         client_ms = int_in(client_ms, "response_ms", 0, MAX_RESPONSE_MS)
     try:
-        saved = db.write(queries.submit_label, pair_id, _me(), choice, s.clock(), client_ms)
+        saved = db.write(queries.submit_label, pair_id, _me(), choice, s.clock(), client_ms, _swapped(pair_id))
     except queries.QueueError as exc:
         abort(exc.status, exc.message)
-    return jsonify({"pair_id": pair_id, "choice": saved.choice, "label_id": saved.id}), 201
+    # The answer echoes what the person pressed; the stored choice is in the learner's order.
+    return jsonify({"pair_id": pair_id, "choice": choice, "label_id": saved.id}), 201
 
 
 @bp.post("/api/pairs/<pair_id>/undo")
@@ -91,7 +99,7 @@ def undo(pair_id: str):
     except queries.QueueError as exc:
         abort(exc.status, exc.message)
     pair = db.session().get(Pair, pair_id, populate_existing=True)
-    return jsonify(pair_public(pair, s.clip_fps))
+    return jsonify(pair_public(pair, s.clip_fps, _swapped(pair_id)))
 
 
 @bp.get("/api/me/progress")

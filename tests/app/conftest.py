@@ -211,6 +211,20 @@ def engine(app):
     return engine_of(app)
 
 
+def shown_choice(secret: str, annotator_id: int, pair_id: str, learner_choice: str) -> str:
+    """The button a person presses on the page to answer ``learner_choice`` in the learner's order (the
+    page may show the pair's sides swapped to them)."""
+    swapped = queries.shown_swapped(secret, annotator_id, pair_id)
+    return queries.SWAP_CHOICE[learner_choice] if swapped else learner_choice
+
+
+def account_id(app, name: str) -> int:
+    from app.store.models import Annotator
+
+    with Session(engine_of(app)) as s:
+        return s.exec(select(Annotator.id).where(Annotator.name == name)).scalar_one()
+
+
 @pytest.fixture
 def auth_helpers():
     """``(login, csrf_of)`` for tests that drive the login form themselves."""

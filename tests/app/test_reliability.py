@@ -26,6 +26,7 @@ from app.store import queries
 from app.store.agreement import agreement
 from app.store.engine import transact
 from app.store.models import Label, Pair
+from tests.app.conftest import account_id, shown_choice
 
 SERVER = textwrap.dedent(
     """
@@ -77,7 +78,8 @@ def test_label_committed_before_201_survives_kill9(app, add_pairs, make_user, se
         proc.kill()  # SIGKILL: no shutdown hooks, no chance to flush anything late
         proc.wait()
     con = sqlite3.connect(app.extensions["preflab.engine"].url.database)
-    assert con.execute("SELECT pair_id, choice FROM labels").fetchall() == [(pid, "right")]
+    stored = shown_choice("k", account_id(app, "ann"), pid, "right")  # "right" as pressed, in the learner's order
+    assert con.execute("SELECT pair_id, choice FROM labels").fetchall() == [(pid, stored)]
     con.close()
 
 

@@ -249,7 +249,7 @@ def test_oracle_runs_record_pairs_and_labels_like_human_runs(engine, clock, make
     assert {x["source"] for x in o_lines} == {"oracle"} and {x["annotator"] for x in o_lines} == {
         "scripted(oracle)"
     }
-    optional = {"response_ms"}  # only a person has a response time
+    optional = {"response_ms", "swapped"}  # only a person has a response time and a side order
     assert {frozenset(x) - optional for x in o_lines} == {frozenset(x) - optional for x in h_lines}
     assert sorted(x["left"]["observations"] for x in o_lines) == sorted(
         x["left"]["observations"] for x in h_lines

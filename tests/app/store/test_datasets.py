@@ -211,3 +211,23 @@ def test_mutated_jsonl_clear_error_rows_unchanged(engine, labeled):
         # else: the damage left every line valid (e.g. inside a number) and the file went in whole
 
     check()
+
+
+def test_a_number_beyond_float32_is_a_line_error_not_a_warning(engine, labeled):
+    """Found by the mutation test: 1e39 is finite as JSON but overflows the stored float32."""
+    rec = json.loads(_lines(engine)[0])
+    rec["left"]["observations"][0][0] = 1e39
+    with pytest.raises(datasets.ImportFailed, match="beyond float32"):
+        datasets.parse_all([json.dumps(rec)])
+
+
+def test_swapped_is_optional_and_must_be_a_bool(engine, labeled):
+    rec = json.loads(_lines(engine)[0])
+    for bad in ("yes", 1, None):
+        rec["swapped"] = bad
+        if bad is None:
+            del rec["swapped"]
+            datasets.parse_all([json.dumps(rec)])  # absent: fine (oracle lines, older exports)
+            continue
+        with pytest.raises(datasets.ImportFailed, match="swapped must be true or false"):
+            datasets.parse_all([json.dumps(rec)])

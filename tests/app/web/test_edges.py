@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import pytest
@@ -198,3 +199,65 @@ def test_an_annotator_opening_the_dashboard_gets_an_html_403_page(client_as):
     assert b"403" in page.data and b"researchers only" in page.data and b"Back to labeling" in page.data
     script = c.get("/research", headers={"Accept": "application/json"})
     assert script.status_code == 403 and script.get_json() == {"error": "researchers only"}
+
+
+def test_29_sides_are_shown_in_random_order_and_mapped_back_once(client_as, add_pairs, engine, app):
+    from app.store.datasets import export_lines
+    from app.store.queries import SWAP_CHOICE
+    from tests.app.conftest import account_id
+
+    n = 40
+    ids = add_pairs(n)
+    c = client_as("annotator", name="ann")
+    with Session(engine) as s:
+        from app.store.models import Pair
+
+        clips = {p.id: (p.left_clip, p.right_clip) for p in s.exec(select(Pair)).scalars()}
+    pressed, shown = {}, {}
+    for i in range(n):
+        body = c.get("/api/pairs/next").get_json()
+        pid = body["pair_id"]
+        shown[pid] = body["left_url"].rsplit("/", 1)[1] != clips[pid][0]  # the learner's right clip is on the left
+        pressed[pid] = ("left", "right", "equal")[i % 3]
+        assert c.post(f"/api/pairs/{pid}/label", json={"choice": pressed[pid]},
+                      headers={"X-CSRFToken": c.csrf}).get_json()["choice"] == pressed[pid]  # fmt: skip
+    assert set(shown) == set(ids) and 10 <= sum(shown.values()) <= 30  # both orders, near half each
+    with Session(engine) as s:
+        labels = {lab.pair_id: lab for lab in s.exec(select(Label)).scalars()}
+        lines = [json.loads(x) for x in export_lines(s, "run1")]
+    for pid, lab in labels.items():
+        assert lab.swapped is shown[pid]
+        assert lab.choice == (SWAP_CHOICE[pressed[pid]] if shown[pid] else pressed[pid])  # the learner's order
+    assert {x["swapped"] for x in lines} == {True, False} and all(
+        x["label"] == labels[x["pair_id"]].choice for x in lines)
+    # the draw is the same at every ask (undo hands the same order back) and per annotator
+    ann = account_id(app, "ann")
+    from app.store.queries import shown_swapped
+
+    assert all(shown_swapped("test-secret", ann, pid) is shown[pid] for pid in ids)
+    assert [shown_swapped("test-secret", ann + 1, pid) for pid in ids] != [shown[pid] for pid in ids]
+    stats = client_as("researcher").get("/api/agreement?run=run1").get_json()
+    (mine,) = [r for r in stats["annotators"] if r["annotator"] == "ann"]
+    sided = [pid for pid in ids if pressed[pid] != "equal"]
+    assert mine["left_rate"] == pytest.approx(sum(pressed[p] == "left" for p in sided) / len(sided))
+    assert mine["skip_rate"] == 0.0 and mine["median_response_ms"] is not None
+
+
+def test_29_a_swapped_answer_reaches_the_learner_in_its_order(client_as, add_pairs, engine, clock):
+    from app.runtime.human_teacher import SQLTeacher
+    from tests.app.conftest import account_id
+
+    ids = add_pairs(12)
+    c = client_as("annotator", name="ann")
+    ann = account_id(c.application, "ann")
+    from app.store.queries import shown_swapped
+
+    for _ in ids:
+        pid = c.get("/api/pairs/next").get_json()["pair_id"]
+        c.post(f"/api/pairs/{pid}/label", json={"choice": "left"}, headers={"X-CSRFToken": c.csrf})
+    clock.advance(60)
+    teacher = SQLTeacher(engine, "run1", "walker_walk", 8, clock=clock, undo_window_s=20)
+    got = dict(teacher.poll())
+    assert set(got) == set(ids)
+    assert {pid: got[pid] for pid in ids} == {pid: 0.0 if shown_swapped("test-secret", ann, pid) else 1.0
+                                              for pid in ids}  # fmt: skip

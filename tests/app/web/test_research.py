@@ -9,6 +9,7 @@ import json
 from sqlmodel import Session
 
 from app.store.models import Annotator, Label, Metric, Pair, PseudoLabel, PseudoLabelRound, Run
+from tests.app.conftest import account_id, shown_choice
 
 
 def test_dashboard_page(client_as):
@@ -98,9 +99,10 @@ def test_metrics_and_pseudo_rounds(client_as, add_pairs, engine):
 def test_agreement_endpoint(client_as, add_pairs, send, engine):
     (pid,) = add_pairs(1, k=2)
     a, b = client_as(name="ann"), client_as(name="bob")
-    for c, choice in ((a, "left"), (b, "left")):
+    for c, name in ((a, "ann"), (b, "bob")):  # both answer "left" in the learner's order
         c.get("/api/pairs/next")
-        assert send(c, f"/api/pairs/{pid}/label", {"choice": choice}).status_code == 201
+        pressed = shown_choice("test-secret", account_id(c.application, name), pid, "left")
+        assert send(c, f"/api/pairs/{pid}/label", {"choice": pressed}).status_code == 201
     with Session(engine) as s:
         s.add(Label(pair_id=pid, source="oracle", oracle_spec="scripted", choice="right"))
         s.commit()
