@@ -16,6 +16,7 @@ from app.config import Settings
 from app.store import db
 from app.store.models import Pair, Run
 from app.store.payload import encode_payload
+from app.store.queries import SWAP_CHOICE
 from app.store.users import create_user
 
 pytestmark = pytest.mark.slow
@@ -158,10 +159,14 @@ def test_label_three_pairs_with_keyboard(server, tmp_path):
     assert not errors, errors
     con = sqlite3.connect(server["db"])
     rows = con.execute(
-        "SELECT l.pair_id, l.choice, l.response_ms FROM labels l JOIN annotators a ON a.id = l.annotator_id"
-        " WHERE a.name = 'ann' ORDER BY l.id"
+        "SELECT l.pair_id, l.choice, l.response_ms, l.swapped FROM labels l JOIN annotators a"
+        " ON a.id = l.annotator_id WHERE a.name = 'ann' ORDER BY l.id"
     ).fetchall()
     con.close()
-    assert [(r[0], r[1]) for r in rows] == list(zip(seen, ["left", "right", "equal"], strict=True))
+    # The keys pressed, in the order shown; stored in the learner's order (sides may be shown swapped).
+    assert all(r[3] in (0, 1) for r in rows)
+    pressed = [SWAP_CHOICE[r[1]] if r[3] else r[1] for r in rows]
+    assert [(r[0], p) for r, p in zip(rows, pressed, strict=True)] == list(zip(seen, ["left", "right", "equal"],
+                                                                               strict=True))  # fmt: skip
     assert all(r[2] is not None and r[2] >= 0 for r in rows)
     print("screenshots in", tmp_path)
