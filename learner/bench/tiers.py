@@ -5,7 +5,8 @@ writes ``DIR/tier.json`` (the runs, their wall time). The tiers:
 
 - ``validation``: pebble's accuracy against updates on the validation pools (pool seed 1), which the
   schedule in ``learner.config.REWARD_SCHEDULES`` was chosen from, and the τ / α sweeps.
-- ``main``: walker_walk and button-press, all seven methods, 50-1000 labels, 10 paired seeds, oracle.
+- ``main``: walker_walk and button-press, all seven methods, 50-1000 labels, 10 paired seeds, oracle;
+  and strapper with the validation sweep's α = 0.5 on the same seeds.
 - ``ablation``: aligned vs independent crop starts (surf, strapper) on the main tier's pools.
 - ``breadth``: four more envs (pebble, surf, strapper; 50/200/1000 labels; 5 seeds), and B-Pref's
   mistake (ε = 0.1) and stochastic teachers on walker_walk and button-press.
@@ -59,7 +60,11 @@ def _validation() -> list[TierRun]:
 
 TIERS: dict[str, list[TierRun]] = {
     "validation": _validation(),
-    "main": [TierRun(f"main-{e}", e, DEFAULT_METHODS, BUDGETS, TEN) for e in MAIN_ENVS],
+    "main": [TierRun(f"main-{e}", e, DEFAULT_METHODS, BUDGETS, TEN) for e in MAIN_ENVS]
+    # α = 0.5 won the validation sweep (button-press, 50 labels: +0.055 over α = 1); the paper's α = 1 stays
+    # the default, so the tuned value is its own row, on the same seeds (paired with the table above).
+    + [TierRun(f"main-{e}-alpha0.5", e, ("strapper",), BUDGETS, TEN, sets={"semi_peer_alpha": 0.5})
+       for e in MAIN_ENVS],
     "ablation": [TierRun(f"aligned-{e}", e, ("surf", "strapper"), BUDGETS, TEN, sets={"semi_crop_aligned": True})
                  for e in MAIN_ENVS],  # fmt: skip
     "breadth": [TierRun(f"breadth-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE)

@@ -24,7 +24,10 @@ def test_tier_runs_are_well_formed(name):
 def test_tier_sizes_match_the_issue():
     main = TIERS["main"]
     assert {r.env for r in main} == {"walker_walk", "button-press"}
-    assert all(len(r.methods) == 7 and r.labels == (50, 100, 200, 500, 1000) and len(r.seeds) >= 10 for r in main)
+    full = [r for r in main if not r.sets]
+    assert len(full) == 2 and all(len(r.methods) == 7 and r.labels == (50, 100, 200, 500, 1000)
+                                  and len(r.seeds) >= 10 for r in full)  # fmt: skip
+    assert all(r.seeds == full[0].seeds and r.labels == full[0].labels for r in main)  # paired with the table
     size = TIERS["size"]
     cfg = tier_config(size[0])
     assert (cfg.reward.reward_hidden_dim, cfg.reward.reward_hidden_depth, cfg.reward.reward_batch_size,
