@@ -17,6 +17,7 @@ let busy = false;
 let last = null; // {pairId, until}
 let undoTimer = 0;
 let emptyTimer = 0;
+let briefed = sessionStorage.getItem("preflab.briefed") || ""; // the task last shown in full this session
 
 async function api(method, url, body) {
   const opts = { method, headers: { "X-CSRFToken": csrf, Accept: "application/json" }, credentials: "same-origin" };
@@ -78,9 +79,36 @@ function showEmpty() {
   emptyTimer = setTimeout(() => fillDeck(), 4000);
 }
 
+// The task in full before the first pair of a session (and whenever it changes), then one line above the clips.
+function brief(pair) {
+  const task = `${pair.env || ""}\n${pair.instruction || ""}`;
+  $("task-env").textContent = pair.env || "";
+  $("task-text").textContent = pair.instruction || "";
+  $("task").hidden = !pair.instruction;
+  if (!pair.instruction || task === briefed) return false;
+  $("intro-title").textContent = `Task: ${pair.env}`;
+  $("intro-text").textContent = pair.instruction;
+  $("intro").hidden = false;
+  $("task").hidden = true; // the same words are in the box
+  $("clips").hidden = $("transport").hidden = $("answers").hidden = true;
+  $("intro-start").focus();
+  return true;
+}
+
+function startLabeling() {
+  const card = current();
+  if ($("intro").hidden || !card) return;
+  briefed = `${card.pair.env || ""}\n${card.pair.instruction || ""}`;
+  sessionStorage.setItem("preflab.briefed", briefed);
+  $("intro").hidden = true;
+  $("intro-start").blur();
+  show();
+}
+
 function show() {
   const card = current();
   $("empty").hidden = true;
+  if (brief(card.pair)) return;
   $("clips").hidden = $("transport").hidden = $("answers").hidden = false;
   $("left-slot").replaceChildren(card.left);
   $("right-slot").replaceChildren(card.right);
@@ -201,6 +229,10 @@ async function refreshProgress() {
 document.addEventListener("keydown", (e) => {
   if (e.ctrlKey || e.metaKey || e.altKey) return;
   if (e.target instanceof HTMLInputElement && e.target.type !== "range") return;
+  if (!$("intro").hidden) { // the task first: only Enter / Space (the focused button) go on
+    if (e.key === "Enter" || e.key === " ") { e.preventDefault(); startLabeling(); }
+    return;
+  }
   let handled = true;
   if (KEYS[e.key]) answer(KEYS[e.key]);
   else if (e.key === " ") togglePlay();
@@ -215,6 +247,7 @@ document.addEventListener("keydown", (e) => {
 for (const b of document.querySelectorAll("[data-choice]")) b.addEventListener("click", () => answer(b.dataset.choice));
 for (const b of document.querySelectorAll("[data-speed]")) b.addEventListener("click", () => setSpeed(Number(b.dataset.speed)));
 $("play").addEventListener("click", togglePlay);
+$("intro-start").addEventListener("click", startLabeling);
 $("undo").addEventListener("click", undo);
 $("scrub").addEventListener("input", (e) => {
   const v = current() && current().left;

@@ -32,6 +32,8 @@ async function loadRuns() {
   if (status !== 200) return;
   const body = $("runs").tBodies[0];
   body.replaceChildren(...data.map(runRow));
+  const mine = data.find((r) => r.run_id === selected);
+  if (mine && instructionShown === null) $("instruction").value = instructionShown = mine.instruction;
   // Open on the run that is training (the newest of them), else the newest run.
   const running = data.find((r) => r.status === "running");
   if (!selected && data.length) selectRun((running || data[0]).run_id);
@@ -81,9 +83,14 @@ function selectRun(id) {
   $("plot-run").textContent = `(run ${id})`;
   $("export-link").href = `/export.jsonl?run=${encodeURIComponent(id)}`;
   $("export-human").href = `/export.jsonl?run=${encodeURIComponent(id)}&source=human`;
+  $("instruction-form").hidden = false;
+  $("instruction-run").textContent = id;
+  instructionShown = null;
   loadRuns();
   refresh();
 }
+
+let instructionShown = null; // the selected run's instruction as last put in the box (not overwritten while typing)
 
 // A line chart on a canvas: axes with min/max ticks, one series, no library (CSP allows none).
 function lineChart(canvas, xs, ys, yFixed) {
@@ -178,6 +185,14 @@ function showAgreement(a) {
     return tr;
   }));
 }
+
+$("instruction-form").addEventListener("submit", async (e) => {
+  e.preventDefault();
+  const { status, data } = await api("PUT", `/api/runs/${encodeURIComponent(selected)}/instruction`, { instruction: $("instruction").value });
+  $("run-status").textContent = status < 300 ? `Run ${data.run_id}: annotators now read "${data.instruction}".` : data.error;
+  instructionShown = null;
+  loadRuns();
+});
 
 $("new-run").addEventListener("submit", async (e) => {
   e.preventDefault();

@@ -50,6 +50,7 @@ class Run(SQLModel, table=True):
     config_json: str = "{}"
     error: str | None = None  # traceback text when status is "failed"
     waiting_labels: int = 0  # queries the learner asked and still waits for ("waiting for N labels")
+    instruction: str | None = None  # what "better" means, shown to annotators; None: the env's default
     created_at: datetime = Field(default_factory=utcnow)
     updated_at: datetime = Field(default_factory=utcnow)
 

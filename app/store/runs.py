@@ -15,6 +15,7 @@ from sqlalchemy import select, update
 from sqlmodel import Session
 
 from app.config import iso_z
+from app.store.instructions import MAX_CHARS, instruction_of
 from app.store.models import TEACHERS, Metric, PseudoLabelRound, Run
 from app.store.queries import QueueError
 
@@ -39,6 +40,7 @@ def run_public(run: Run) -> dict:
         "waiting_labels": run.waiting_labels,
         "audit_fraction": run.audit_fraction,
         "error": run.error,
+        "instruction": instruction_of(run, run.env),
         "updated_at": iso_z(run.updated_at),
     }
 
@@ -57,10 +59,13 @@ def create_run(
     config: dict,
     now: datetime,
     run_id: str | None = None,
+    instruction: str | None = None,
 ) -> Run:
     """Add a run in status ``created`` (the supervisor starts it once it is set to ``running``)."""
     if teacher not in TEACHERS:
         raise QueueError(400, f"teacher must be one of {', '.join(TEACHERS)}")
+    if instruction is not None and (not isinstance(instruction, str) or len(instruction.strip()) > MAX_CHARS):
+        raise QueueError(400, f"instruction must be text of at most {MAX_CHARS} characters")
     try:
         config_json = json.dumps(config, sort_keys=True, allow_nan=False)
     except ValueError as exc:
@@ -72,9 +77,24 @@ def create_run(
         teacher=teacher,
         budget=budget,
         config_json=config_json,
+        instruction=(instruction or "").strip() or None,
         created_at=now,
         updated_at=now,
     )
+    s.add(run)
+    s.flush()
+    return run
+
+
+def set_instruction(s: Session, run_id: str, text: str | None, now: datetime) -> Run:
+    """Give a run its own instruction (empty or None: back to the env's default); 404 unknown run."""
+    if text is not None and (not isinstance(text, str) or len(text.strip()) > MAX_CHARS):
+        raise QueueError(400, f"instruction must be text of at most {MAX_CHARS} characters")
+    run = s.get(Run, run_id)
+    if run is None:
+        raise QueueError(404, "unknown run")
+    run.instruction = (text or "").strip() or None
+    run.updated_at = now
     s.add(run)
     s.flush()
     return run

@@ -6,7 +6,8 @@ from flask import Blueprint, abort, current_app, jsonify, render_template, reque
 
 from app.config import Settings, iso_z
 from app.store import db, queries
-from app.store.models import Pair
+from app.store.instructions import instruction_of
+from app.store.models import Pair, Run
 from app.web.auth import current_user
 from app.web.inputs import int_in, json_body
 
@@ -68,7 +69,9 @@ def next_pair():
     pair = db.write(queries.claim_next, _me(), s.clock(), s.lease_seconds, exclude)
     if pair is None:
         return "", 204
-    return jsonify(pair_public(pair, s.clip_fps, _swapped(pair.id)))
+    run = db.session().get(Run, pair.run_id)
+    return jsonify({**pair_public(pair, s.clip_fps, _swapped(pair.id)), "env": pair.env,
+                    "instruction": instruction_of(run, pair.env)})  # fmt: skip
 
 
 @bp.post("/api/pairs/<pair_id>/label")

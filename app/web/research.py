@@ -58,7 +58,7 @@ def list_runs():
 
 @bp.post("/api/runs")
 def create_run():
-    """Add a run in status ``created``: ``{"env", "method", "teacher", "budget", "config"}``."""
+    """Add a run in status ``created``: ``{"env", "method", "teacher", "budget", "config", "instruction"}``."""
     body = json_body()
     env, method = body.get("env"), body.get("method")
     budget, config = int_in(body.get("budget", 0), "budget", 0, MAX_BUDGET), body.get("config", {})
@@ -69,9 +69,8 @@ def create_run():
     if not isinstance(config, dict):
         abort(400, "config must be an object")
     try:
-        run = db.write(
-            runs.create_run, env, method, body.get("teacher", "human"), budget, config, _settings().clock()
-        )
+        run = db.write(runs.create_run, env, method, body.get("teacher", "human"), budget, config,
+                       _settings().clock(), instruction=body.get("instruction"))  # fmt: skip
     except QueueError as exc:
         _refused(exc)
     return jsonify(runs.run_public(run)), 201
@@ -100,6 +99,16 @@ def run_teacher(run_id: str):
         abort(400, "teacher must be a string")
     try:
         run = db.write(runs.set_teacher, run_id, teacher, _settings().clock(), fraction)
+    except QueueError as exc:
+        _refused(exc)
+    return jsonify(runs.run_public(run))
+
+
+@bp.put("/api/runs/<run_id>/instruction")
+def run_instruction(run_id: str):
+    """Set what annotators of this run read as "better": ``{"instruction": "…"}`` (empty: the env's default)."""
+    try:
+        run = db.write(runs.set_instruction, run_id, json_body().get("instruction"), _settings().clock())
     except QueueError as exc:
         _refused(exc)
     return jsonify(runs.run_public(run))

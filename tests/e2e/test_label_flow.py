@@ -113,6 +113,19 @@ def test_label_three_pairs_with_keyboard(server, tmp_path):
         page.fill("input[name=password]", server["password"])
         page.click("button[type=submit]")
         page.wait_for_url(server["url"] + "/")
+        # The task comes first: env and instruction, clips hidden, answer keys do nothing until Enter.
+        page.wait_for_selector("#intro:not([hidden])")
+        assert "walker_walk" in page.inner_text("#intro-title")
+        assert page.inner_text("#intro-text") == "The better clip walks forward faster while staying upright."
+        assert page.is_hidden("#answers") and page.evaluate("document.activeElement.id") == "intro-start"
+        page.screenshot(path=str(tmp_path / "task_1280.png"))
+        page.set_viewport_size({"width": 375, "height": 740})
+        page.screenshot(path=str(tmp_path / "task_375.png"))
+        page.set_viewport_size({"width": 1280, "height": 800})
+        page.keyboard.press("ArrowLeft")  # not an answer while the task is shown
+        page.keyboard.press("Enter")
+        page.wait_for_selector("#intro", state="hidden")
+        assert page.inner_text("#task").startswith("walker_walk")
         page.wait_for_function(
             "() => { const v = document.querySelectorAll('#clips video');"
             " return v.length === 2 && [...v].every(x => x.readyState >= 2 && x.currentTime > 0); }",

@@ -176,3 +176,21 @@ def test_import_upload_form(client_as, add_pairs, send, rows):
     text = c.get("/export.jsonl").get_data().replace(b"run1-p", b"up-p")
     r = c.post("/import", data={"file": (io.BytesIO(text), "x.jsonl")}, headers={"X-CSRFToken": c.csrf})
     assert r.status_code == 201 and r.get_json()["pairs_added"] == 1
+
+
+def test_each_run_tells_annotators_what_better_means(client_as, add_pairs, send):
+    add_pairs(2)
+    ann, rita = client_as(name="ann"), client_as("researcher", name="rita")
+    first = ann.get("/api/pairs/next").get_json()
+    assert first["env"] == "walker_walk"
+    assert first["instruction"] == "The better clip walks forward faster while staying upright."
+    r = send(rita, "/api/runs/run1/instruction", {"instruction": "  Prefer the clip that falls less.  "}, method="put")
+    assert r.status_code == 200 and r.get_json()["instruction"] == "Prefer the clip that falls less."
+    assert ann.get("/api/pairs/next").get_json()["instruction"] == "Prefer the clip that falls less."
+    assert send(rita, "/api/runs/run1/instruction", {"instruction": "x" * 501}, method="put").status_code == 400
+    assert send(rita, "/api/runs/nope/instruction", {"instruction": "x"}, method="put").status_code == 404
+    assert send(ann, "/api/runs/run1/instruction", {"instruction": "mine"}, method="put").status_code == 403
+    back = send(rita, "/api/runs/run1/instruction", {"instruction": ""}, method="put").get_json()
+    assert back["instruction"].startswith("The better clip walks")  # empty: the env's default again
+    made = send(rita, "/api/runs", {"env": "button-press", "method": "pebble", "instruction": "Press it."})
+    assert made.status_code == 201 and made.get_json()["instruction"] == "Press it."
