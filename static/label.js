@@ -32,8 +32,9 @@ async function api(method, url, body) {
   return { status: resp.status, data };
 }
 
-function makeVideo(mp4, webm) {
+function makeVideo(mp4, webm, label) {
   const v = document.createElement("video");
+  v.setAttribute("aria-label", label);
   v.muted = true;
   v.playsInline = true;
   v.preload = "auto";
@@ -49,7 +50,9 @@ function makeVideo(mp4, webm) {
 }
 
 function makeCard(pair) {
-  const card = { pair, left: makeVideo(pair.left_url, pair.left_webm_url), right: makeVideo(pair.right_url, pair.right_webm_url) };
+  const card = { pair, left: makeVideo(pair.left_url, pair.left_webm_url, "Left clip"),
+    right: makeVideo(pair.right_url, pair.right_webm_url, "Right clip"),
+    watched: pair.watch_first === false, seen: 0, lastT: 0 };
   $("preload").append(card.left, card.right);
   return card;
 }
@@ -118,7 +121,20 @@ function show() {
     v.currentTime = 0;
   }
   shownAt = performance.now();
+  card.seen = 0;
+  card.lastT = 0;
+  setWatched(card, card.watched);
   if (playing) playBoth();
+}
+
+// Answers wait until both clips have played through once (a run setting): seconds played count, jumps
+// (scrubbing) do not. The response time starts then.
+function setWatched(card, yes) {
+  card.watched = yes;
+  if (yes) shownAt = performance.now();
+  root.classList.toggle("unwatched", !yes);
+  for (const b of document.querySelectorAll("[data-choice]")) b.disabled = !yes;
+  $("watch-hint").hidden = yes;
 }
 
 function videos() { const c = current(); return c ? [c.left, c.right] : []; }
@@ -148,6 +164,12 @@ function tick() {
     const [a, b] = [card.left, card.right];
     const frame = 1 / (card.pair.fps || 30);
     const dur = Math.min(a.duration || 0, b.duration || a.duration || 0);
+    const step = a.currentTime - card.lastT;
+    if (!card.watched && step > 0 && step < 0.25) {
+      card.seen += step;
+      if (dur && card.seen >= dur - 2 * frame) setWatched(card, true);
+    }
+    card.lastT = a.currentTime;
     if (dur && (a.ended || b.ended || a.currentTime >= dur - frame / 2)) {
       seekBoth(0);
       if (playing) playBoth();
@@ -164,6 +186,7 @@ function tick() {
 async function answer(choice) {
   const card = current();
   if (!card || busy) return;
+  if (!card.watched) { say("Watch both clips to the end first.", false); return; }
   busy = true;
   root.classList.add("busy");
   const ms = Math.round(performance.now() - shownAt);
@@ -198,7 +221,9 @@ async function undo() {
     if (status === 200) {
       const dropped = deck.splice(1); // keep the deck at two: the undone pair, then the one on screen
       for (const c of dropped) c.left.remove(), c.right.remove();
-      deck.unshift(makeCard(data));
+      const again = makeCard(data);
+      again.watched = true; // seen before the answer that was taken back
+      deck.unshift(again);
       show();
       say("Answer taken back — answer this pair again.", false);
       last = null;
@@ -229,6 +254,9 @@ async function refreshProgress() {
 document.addEventListener("keydown", (e) => {
   if (e.ctrlKey || e.metaKey || e.altKey) return;
   if (e.target instanceof HTMLInputElement && e.target.type !== "range") return;
+  // A focused control keeps its own keys: ←/→ move the scrubber, Space/Enter press a focused button.
+  if (e.target instanceof HTMLInputElement && e.target.type === "range" && (e.key === "ArrowLeft" || e.key === "ArrowRight")) return;
+  if (e.target instanceof HTMLButtonElement && (e.key === " " || e.key === "Enter")) return;
   if (!$("intro").hidden) { // the task first: only Enter / Space (the focused button) go on
     if (e.key === "Enter" || e.key === " ") { e.preventDefault(); startLabeling(); }
     return;
@@ -244,7 +272,13 @@ document.addEventListener("keydown", (e) => {
   if (handled) e.preventDefault();
 });
 
-for (const b of document.querySelectorAll("[data-choice]")) b.addEventListener("click", () => answer(b.dataset.choice));
+for (const b of document.querySelectorAll("[data-choice]")) {
+  b.addEventListener("click", (e) => {
+    // After a mouse click the button would keep focus, and Enter would then answer the next, unseen pair.
+    if (e.detail > 0) b.blur();
+    answer(b.dataset.choice);
+  });
+}
 for (const b of document.querySelectorAll("[data-speed]")) b.addEventListener("click", () => setSpeed(Number(b.dataset.speed)));
 $("play").addEventListener("click", togglePlay);
 $("intro-start").addEventListener("click", startLabeling);

@@ -33,7 +33,10 @@ async function loadRuns() {
   const body = $("runs").tBodies[0];
   body.replaceChildren(...data.map(runRow));
   const mine = data.find((r) => r.run_id === selected);
-  if (mine && instructionShown === null) $("instruction").value = instructionShown = mine.instruction;
+  if (mine && instructionShown === null) {
+    $("instruction").value = instructionShown = mine.instruction;
+    $("watch-first").checked = mine.watch_first;
+  }
   // Open on the run that is training (the newest of them), else the newest run.
   const running = data.find((r) => r.status === "running");
   if (!selected && data.length) selectRun((running || data[0]).run_id);
@@ -188,7 +191,8 @@ function showAgreement(a) {
 
 $("instruction-form").addEventListener("submit", async (e) => {
   e.preventDefault();
-  const { status, data } = await api("PUT", `/api/runs/${encodeURIComponent(selected)}/instruction`, { instruction: $("instruction").value });
+  const { status, data } = await api("PUT", `/api/runs/${encodeURIComponent(selected)}/labeling`,
+    { instruction: $("instruction").value, watch_first: $("watch-first").checked });
   $("run-status").textContent = status < 300 ? `Run ${data.run_id}: annotators now read "${data.instruction}".` : data.error;
   instructionShown = null;
   loadRuns();

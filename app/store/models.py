@@ -51,6 +51,7 @@ class Run(SQLModel, table=True):
     error: str | None = None  # traceback text when status is "failed"
     waiting_labels: int = 0  # queries the learner asked and still waits for ("waiting for N labels")
     instruction: str | None = None  # what "better" means, shown to annotators; None: the env's default
+    watch_first: bool = True  # answers only once both clips have played through once
     created_at: datetime = Field(default_factory=utcnow)
     updated_at: datetime = Field(default_factory=utcnow)
 

@@ -41,6 +41,7 @@ def run_public(run: Run) -> dict:
         "audit_fraction": run.audit_fraction,
         "error": run.error,
         "instruction": instruction_of(run, run.env),
+        "watch_first": run.watch_first is not False,
         "updated_at": iso_z(run.updated_at),
     }
 
@@ -86,14 +87,25 @@ def create_run(
     return run
 
 
-def set_instruction(s: Session, run_id: str, text: str | None, now: datetime) -> Run:
-    """Give a run its own instruction (empty or None: back to the env's default); 404 unknown run."""
-    if text is not None and (not isinstance(text, str) or len(text.strip()) > MAX_CHARS):
+_UNSET = object()
+
+
+def set_labeling(s: Session, run_id: str, now: datetime, instruction: object = _UNSET,
+                 watch_first: object = _UNSET) -> Run:  # fmt: skip
+    """Change how a run is labeled: its instruction (empty or None: the env's default) and whether
+    answers wait until both clips have played once; a field not given stays. 404 unknown run."""
+    if instruction is not _UNSET and instruction is not None and (
+            not isinstance(instruction, str) or len(instruction.strip()) > MAX_CHARS):  # fmt: skip
         raise QueueError(400, f"instruction must be text of at most {MAX_CHARS} characters")
+    if watch_first is not _UNSET and not isinstance(watch_first, bool):
+        raise QueueError(400, "watch_first must be true or false")
     run = s.get(Run, run_id)
     if run is None:
         raise QueueError(404, "unknown run")
-    run.instruction = (text or "").strip() or None
+    if instruction is not _UNSET:
+        run.instruction = (instruction or "").strip() or None  # type: ignore[union-attr]
+    if watch_first is not _UNSET:
+        run.watch_first = watch_first  # type: ignore[assignment]
     run.updated_at = now
     s.add(run)
     s.flush()

@@ -71,7 +71,8 @@ def next_pair():
         return "", 204
     run = db.session().get(Run, pair.run_id)
     return jsonify({**pair_public(pair, s.clip_fps, _swapped(pair.id)), "env": pair.env,
-                    "instruction": instruction_of(run, pair.env)})  # fmt: skip
+                    "instruction": instruction_of(run, pair.env),
+                    "watch_first": run is None or run.watch_first is not False})  # fmt: skip
 
 
 @bp.post("/api/pairs/<pair_id>/label")

@@ -104,11 +104,13 @@ def run_teacher(run_id: str):
     return jsonify(runs.run_public(run))
 
 
-@bp.put("/api/runs/<run_id>/instruction")
-def run_instruction(run_id: str):
-    """Set what annotators of this run read as "better": ``{"instruction": "…"}`` (empty: the env's default)."""
+@bp.put("/api/runs/<run_id>/labeling")
+def run_labeling(run_id: str):
+    """How this run is labeled: ``{"instruction": "…" (empty: the env's default), "watch_first": bool}``."""
+    body = json_body()
+    given = {k: body[k] for k in ("instruction", "watch_first") if k in body}
     try:
-        run = db.write(runs.set_instruction, run_id, json_body().get("instruction"), _settings().clock())
+        run = db.write(runs.set_labeling, run_id, _settings().clock(), **given)
     except QueueError as exc:
         _refused(exc)
     return jsonify(runs.run_public(run))

@@ -91,6 +91,8 @@ def server(tmp_path):
     app.extensions["preflab.engine"].dispose()
 
 
+UNLOCKED = "() => !document.getElementById('labeler').classList.contains('unwatched')"
+
 SYNC_JS = """() => {
   const [a, b] = document.querySelectorAll('#clips video');
   return {ready: [a.readyState, b.readyState], t: [a.currentTime, b.currentTime],
@@ -148,6 +150,7 @@ def test_label_three_pairs_with_keyboard(server, tmp_path):
         for i, key in enumerate(("ArrowLeft", "ArrowRight", "ArrowUp")):
             pid = page.get_attribute("#labeler", "data-pair-id")
             seen.append(pid)
+            page.wait_for_function(UNLOCKED, timeout=15_000)  # both clips played through once
             with page.expect_response(lambda r, pid=pid: r.url.endswith(f"/api/pairs/{pid}/label")) as resp:
                 page.keyboard.press(key)
             assert resp.value.status == 201
@@ -182,4 +185,61 @@ def test_label_three_pairs_with_keyboard(server, tmp_path):
     assert [(r[0], p) for r, p in zip(rows, pressed, strict=True)] == list(zip(seen, ["left", "right", "equal"],
                                                                                strict=True))  # fmt: skip
     assert all(r[2] is not None and r[2] >= 0 for r in rows)
+    print("screenshots in", tmp_path)
+
+
+def test_keys_wait_for_watching_and_focused_controls_keep_their_keys(server, tmp_path):
+    """Answers unlock once both clips played through; ←/→ on the focused scrubber scrub; Enter after a
+    mouse click does not answer the next pair; Space on a focused button presses it."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        posted: list[str] = []
+        page.on("request", lambda r: posted.append(r.url) if r.method == "POST" and "/label" in r.url else None)
+        page.goto(server["url"] + "/login")
+        page.fill("input[name=username]", "ann")
+        page.fill("input[name=password]", server["password"])
+        page.click("button[type=submit]")
+        page.wait_for_selector("#intro:not([hidden])")
+        page.keyboard.press("Enter")
+        page.wait_for_function("() => document.querySelectorAll('#clips video').length === 2")
+        first = page.get_attribute("#labeler", "data-pair-id")
+        page.keyboard.press("ArrowLeft")  # too early: the clips have not played through
+        page.wait_for_function("() => document.getElementById('status-text').textContent.startsWith('Watch both')")
+        assert page.is_disabled("[data-choice=left]") and not posted
+        page.screenshot(path=str(tmp_path / "locked_1280.png"))
+        page.wait_for_function(UNLOCKED, timeout=15_000)
+        page.focus("#scrub")
+        page.keyboard.press("ArrowRight")  # scrubs, does not answer
+        page.wait_for_timeout(400)
+        assert not posted and page.get_attribute("#labeler", "data-pair-id") == first
+        with page.expect_response(lambda r: r.url.endswith(f"/api/pairs/{first}/label")) as resp:
+            page.click("[data-choice=equal]")  # the mouse
+        assert resp.value.status == 201
+        page.wait_for_function(f"() => document.getElementById('labeler').dataset.pairId !== '{first}'")
+        second = page.get_attribute("#labeler", "data-pair-id")
+        page.wait_for_function(UNLOCKED, timeout=15_000)
+        page.keyboard.press("Enter")  # the clicked button must not have kept the focus
+        page.wait_for_timeout(400)
+        assert len(posted) == 1 and page.get_attribute("#labeler", "data-pair-id") == second
+        page.focus("[data-choice=right]")
+        with page.expect_response(lambda r: r.url.endswith(f"/api/pairs/{second}/label")) as resp:
+            page.keyboard.press(" ")  # Space on a focused button presses it (not play/pause)
+        assert resp.value.status == 201
+        page.set_viewport_size({"width": 375, "height": 740})
+        page.wait_for_timeout(300)
+        page.screenshot(path=str(tmp_path / "stacked_375.png"), full_page=True)
+        tops = page.eval_on_selector_all("#clips figure", "fs => fs.map(f => f.getBoundingClientRect().top)")
+        assert tops[1] > tops[0]  # stacked below ~700 px
+        labels = page.eval_on_selector_all("#clips video", "vs => vs.map(v => v.getAttribute('aria-label'))")
+        assert labels == ["Left clip", "Right clip"]
+        browser.close()
+    con = sqlite3.connect(server["db"])
+    rows = con.execute("SELECT pair_id, choice, swapped, response_ms FROM labels ORDER BY id").fetchall()
+    con.close()
+    pressed = [(r[0], SWAP_CHOICE[r[1]] if r[2] else r[1]) for r in rows]
+    assert pressed == [(first, "equal"), (second, "right")]
+    assert all(r[3] is not None and r[3] >= 0 for r in rows)
     print("screenshots in", tmp_path)

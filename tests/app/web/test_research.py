@@ -184,13 +184,18 @@ def test_each_run_tells_annotators_what_better_means(client_as, add_pairs, send)
     first = ann.get("/api/pairs/next").get_json()
     assert first["env"] == "walker_walk"
     assert first["instruction"] == "The better clip walks forward faster while staying upright."
-    r = send(rita, "/api/runs/run1/instruction", {"instruction": "  Prefer the clip that falls less.  "}, method="put")
+    r = send(rita, "/api/runs/run1/labeling", {"instruction": "  Prefer the clip that falls less.  "}, method="put")
     assert r.status_code == 200 and r.get_json()["instruction"] == "Prefer the clip that falls less."
     assert ann.get("/api/pairs/next").get_json()["instruction"] == "Prefer the clip that falls less."
-    assert send(rita, "/api/runs/run1/instruction", {"instruction": "x" * 501}, method="put").status_code == 400
-    assert send(rita, "/api/runs/nope/instruction", {"instruction": "x"}, method="put").status_code == 404
-    assert send(ann, "/api/runs/run1/instruction", {"instruction": "mine"}, method="put").status_code == 403
-    back = send(rita, "/api/runs/run1/instruction", {"instruction": ""}, method="put").get_json()
+    assert send(rita, "/api/runs/run1/labeling", {"instruction": "x" * 501}, method="put").status_code == 400
+    assert send(rita, "/api/runs/nope/labeling", {"instruction": "x"}, method="put").status_code == 404
+    assert send(ann, "/api/runs/run1/labeling", {"instruction": "mine"}, method="put").status_code == 403
+    back = send(rita, "/api/runs/run1/labeling", {"instruction": ""}, method="put").get_json()
     assert back["instruction"].startswith("The better clip walks")  # empty: the env's default again
+    assert ann.get("/api/pairs/next").get_json()["watch_first"] is True
+    off = send(rita, "/api/runs/run1/labeling", {"watch_first": False}, method="put").get_json()
+    assert off["watch_first"] is False and off["instruction"].startswith("The better clip walks")  # kept
+    assert ann.get("/api/pairs/next").get_json()["watch_first"] is False
+    assert send(rita, "/api/runs/run1/labeling", {"watch_first": "no"}, method="put").status_code == 400
     made = send(rita, "/api/runs", {"env": "button-press", "method": "pebble", "instruction": "Press it."})
     assert made.status_code == 201 and made.get_json()["instruction"] == "Press it."
