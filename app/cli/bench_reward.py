@@ -70,8 +70,10 @@ def _apply_sets(cfg, overrides):
 @click.option("--tier", type=click.Choice(["validation", "main", "ablation", "breadth", "size"]), default=None,
               help="Run a whole tier of docs/benchmarks.md into --out/<run>/ (ignores the run options above).")
 @click.option("--only", default="", help="With --tier: comma-separated run names to do (default all).")
+@click.option("--report-only", is_flag=True,
+              help="Fit nothing: write the tables from the fits already journaled in --out (a stopped sweep so far).")
 def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, cache_dir, jobs, size, validation,
-                   time_costs, overrides, tier, only) -> None:
+                   time_costs, overrides, tier, only, report_only) -> None:
     """Train every method at every label budget and seed; write results.csv, table.md, accuracy.png."""
     from dataclasses import replace
 
@@ -84,7 +86,8 @@ def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, 
     if tier is not None:
         from learner.bench.tiers import run_tier
 
-        done = run_tier(tier, out, make_runner(jobs), cache_dir, tuple(n for n in only.split(",") if n))
+        done = run_tier(tier, out, make_runner(jobs), cache_dir, tuple(n for n in only.split(",") if n),
+                        report_only=report_only)  # fmt: skip
         for r in done:
             click.echo(f"{r['name']}: {r['fits']} fits in {r['wall_s']:.0f} s -> {out}/{r['name']}/")
         return
@@ -108,7 +111,8 @@ def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, 
     cfg = _apply_sets(cfg, overrides)
     try:
         rows = run_benchmark(env, budgets, names, _int_list(seeds, "--seeds"), out, cfg, pool_file=pool_file,
-                             teacher=teacher, cache_dir=cache_dir, runner=make_runner(jobs))  # fmt: skip
+                             teacher=teacher, cache_dir=cache_dir, runner=make_runner(jobs),
+                             report_only=report_only)  # fmt: skip
     except PairFileError as exc:
         raise click.ClickException(str(exc)) from None
     except (ValueError, RuntimeError) as exc:

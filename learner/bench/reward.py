@@ -223,9 +223,10 @@ def fit_task(source: Source, method: str, n: int, seed: int, cfg: BenchConfig, t
 def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds: list[int], out: str | Path,
                   cfg: BenchConfig = BenchConfig(), pool_file: str | Path | None = None, teacher: str = "oracle",
                   cache_dir: str | Path | None = None, show_progress: bool = True,
-                  runner: Runner | None = None) -> list[dict]:  # fmt: skip
+                  runner: Runner | None = None, report_only: bool = False) -> list[dict]:  # fmt: skip
     """Every method × budget × seed through ``runner``; writes the report (``learner/bench/report.py``).
-    Each finished fit is journaled in ``out/fits.jsonl``: the same call again runs only the missing ones."""
+    Each finished fit is journaled in ``out/fits.jsonl``: the same call again runs only the missing ones;
+    ``report_only`` runs none and reports what the journal holds."""
     from tqdm import tqdm
 
     from learner.bench.report import write_outputs
@@ -258,7 +259,8 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
     # Budget-major, then seed: consecutive tasks share a split (each worker caches the last one).
     keys = [(n, s, m) for n in labels for s in seeds for m in methods]
     # Fits in the journal (an earlier, stopped run of this command) are not run again.
-    tasks = [((n, s, m), fit_task, (source, m, n, s, cfg, teacher)) for n, s, m in keys if (n, s, m) not in log.done]
+    tasks = [((n, s, m), fit_task, (source, m, n, s, cfg, teacher)) for n, s, m in keys
+             if (n, s, m) not in log.done and not report_only]  # fmt: skip
     rows = [log.done[k]["row"] for k in keys if k in log.done]
     curve = [c for k in keys if k in log.done for c in log.done[k]["curve"]]
     failures: list[str] = []
@@ -278,7 +280,9 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
     order = {k: i for i, k in enumerate(keys)}
     rows.sort(key=lambda r: order[(r["labels"], r["seed"], r["method"])] if (r["labels"], r["seed"], r["method"])
               in order else len(order))  # fmt: skip
-    write_outputs(rows, curve, out, title=f"{env}: {about}, teacher {teacher}", config=asdict(cfg),
+    missing = len(keys) - len(rows) - len(failures)
+    partial = f" — partial: {len(rows)} of {len(keys)} fits" if missing else ""
+    write_outputs(rows, curve, out, title=f"{env}: {about}, teacher {teacher}{partial}", config=asdict(cfg),
                   failures=failures)
     if failures:
         raise RuntimeError(f"{len(failures)} of {len(tasks)} fits failed (the rest are in {out}); first: {failures[0]}")

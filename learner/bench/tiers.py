@@ -91,7 +91,7 @@ def tier_config(run: TierRun) -> BenchConfig:
 
 
 def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir: str | Path | None = None,
-             only: tuple[str, ...] = ()) -> list[dict]:  # fmt: skip
+             only: tuple[str, ...] = (), report_only: bool = False) -> list[dict]:  # fmt: skip
     """Every run of tier ``name`` (or the ``only`` ones) into ``out/<run>/``; returns their summaries."""
     if name not in TIERS:
         raise ValueError(f"unknown tier {name!r}; choose one of {', '.join(TIERS)}")
@@ -106,7 +106,11 @@ def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir
             continue
         t0 = time.perf_counter()
         rows = run_benchmark(run.env, list(run.labels), list(run.methods), list(run.seeds), out / run.name,
-                             tier_config(run), teacher=run.teacher, cache_dir=cache_dir, runner=runner)  # fmt: skip
+                             tier_config(run), teacher=run.teacher, cache_dir=cache_dir, runner=runner,
+                             report_only=report_only)  # fmt: skip
+        if report_only:  # the log keeps the wall time of the runs that fitted
+            done.append({"name": run.name, "fits": len(rows), "wall_s": round(time.perf_counter() - t0, 1)})
+            continue
         done.append({**asdict(run), "fits": len(rows), "wall_s": round(time.perf_counter() - t0, 1)})
         names = {d["name"] for d in done}
         runs = [r for r in earlier if r["name"] not in names] + done

@@ -280,6 +280,9 @@ def test_a_stopped_sweep_resumes_from_its_journal_and_refuses_another_pool(pool,
     sweep(out, Serial(), labels=(10,))  # "stopped" after the 10-label fits
     lines = (out / JOURNAL).read_text().splitlines()
     assert len(lines) == 1 + 2  # fingerprint, then one line per finished fit
+    shown = run_benchmark(ENV, [10, 20], ["pebble", "pl"], [0], out, QUICK, cache_dir=cache, show_progress=False,
+                          runner=Counting(), report_only=True)  # fmt: skip
+    assert len(shown) == 2 and "partial: 2 of 4 fits" in (out / "table.md").read_text()
     (out / JOURNAL).write_text("\n".join(lines) + '\n{"key": [20, 0, "pebble"], "res')  # a torn last write
     again = Counting()
     rows = sweep(out, again)
