@@ -18,6 +18,7 @@ let last = null; // {pairId, until}
 let undoTimer = 0;
 let emptyTimer = 0;
 let briefed = sessionStorage.getItem("preflab.briefed") || ""; // the task last shown in full this session
+let paused = false; // "done for now": no answers, no polling until Continue
 
 async function api(method, url, body) {
   const opts = { method, headers: { "X-CSRFToken": csrf, Accept: "application/json" }, credentials: "same-origin" };
@@ -76,6 +77,7 @@ async function fillDeck() {
 }
 
 function showEmpty() {
+  if (paused) return;
   $("empty").hidden = false;
   $("clips").hidden = $("transport").hidden = $("answers").hidden = true;
   clearTimeout(emptyTimer);
@@ -110,6 +112,7 @@ function startLabeling() {
 
 function show() {
   const card = current();
+  if (paused) return;
   $("empty").hidden = true;
   if (brief(card.pair)) return;
   $("clips").hidden = $("transport").hidden = $("answers").hidden = false;
@@ -185,7 +188,7 @@ function tick() {
 
 async function answer(choice) {
   const card = current();
-  if (!card || busy) return;
+  if (!card || busy || paused) return;
   if (!card.watched) { say("Watch both clips to the end first.", false); return; }
   busy = true;
   root.classList.add("busy");
@@ -211,6 +214,7 @@ function advance() {
   if (deck.length) show();
   fillDeck();
   refreshProgress();
+  loadHistory();
 }
 
 async function undo() {
@@ -236,6 +240,84 @@ async function undo() {
   }
 }
 
+// ----- my last answers (change one within the undo window) and "done for now" -----
+
+async function loadHistory() {
+  if (!$("history").open) return;
+  const { status, data } = await api("GET", "/api/me/history?limit=10");
+  if (status !== 200) return;
+  $("history-list").replaceChildren(...data.answers.map((a) => {
+    const li = document.createElement("li");
+    const when = new Date(a.answered_at).toLocaleTimeString();
+    const head = document.createElement("p");
+    head.textContent = `${when}: you chose ${NAMES[a.choice]}` + (a.response_ms === null ? "" : ` after ${(a.response_ms / 1000).toFixed(1)} s`);
+    const clips = document.createElement("div");
+    clips.className = "history-clips";
+    for (const [url, webm, name] of [[a.left_url, a.left_webm_url, "Left"], [a.right_url, a.right_webm_url, "Right"]]) {
+      const v = makeVideo(url, webm, `${name} clip of your answer at ${when}`);
+      v.controls = true;
+      v.preload = "metadata";
+      clips.append(v);
+    }
+    li.append(head, clips);
+    if (a.can_change) li.append(button(`Change this answer`, () => changeAnswer(a.pair_id)));
+    return li;
+  }));
+}
+
+function button(text, onClick) {
+  const b = document.createElement("button");
+  b.type = "button";
+  b.textContent = text;
+  b.addEventListener("click", onClick);
+  return b;
+}
+
+async function changeAnswer(pairId) {
+  if (busy) return;
+  busy = true;
+  try {
+    const { status, data } = await api("POST", `/api/pairs/${encodeURIComponent(pairId)}/undo`);
+    if (status === 200) {
+      const again = makeCard(data);
+      again.watched = true;
+      const dropped = deck.splice(1);
+      for (const c of dropped) c.left.remove(), c.right.remove();
+      deck.unshift(again);
+      show();
+      say("Answer taken back — answer this pair again.", false);
+      last = null;
+      refreshProgress();
+      loadHistory();
+      window.scrollTo(0, 0);
+    } else {
+      say((data && data.error) || "Could not change it.", false);
+    }
+  } finally {
+    busy = false;
+  }
+}
+
+async function doneForNow() {
+  const { status, data } = await api("GET", "/api/me/history?limit=1");
+  if (status !== 200) return;
+  const t = data.today;
+  const pace = t.median_response_ms === null ? "" : `, median ${(t.median_response_ms / 1000).toFixed(1)} s per label`;
+  $("summary-text").textContent = `Today: ${t.labels_today} label${t.labels_today === 1 ? "" : "s"}${pace}. Thank you!`;
+  paused = true;
+  for (const v of videos()) v.pause();
+  $("summary").hidden = false;
+  $("watch-hint").hidden = true;
+  $("clips").hidden = $("transport").hidden = $("answers").hidden = true;
+  $("resume").focus();
+}
+
+function resume() {
+  paused = false;
+  $("summary").hidden = true;
+  if (current()) show(); else fillDeck();
+}
+
 function say(text, canUndo) {
   $("status-text").textContent = text;
   $("undo").hidden = !canUndo;
@@ -257,6 +339,8 @@ document.addEventListener("keydown", (e) => {
   // A focused control keeps its own keys: ←/→ move the scrubber, Space/Enter press a focused button.
   if (e.target instanceof HTMLInputElement && e.target.type === "range" && (e.key === "ArrowLeft" || e.key === "ArrowRight")) return;
   if (e.target instanceof HTMLButtonElement && (e.key === " " || e.key === "Enter")) return;
+  if (e.target instanceof HTMLVideoElement || e.target.closest?.("summary")) return; // a history clip / the toggle
+  if (paused) return;
   if (!$("intro").hidden) { // the task first: only Enter / Space (the focused button) go on
     if (e.key === "Enter" || e.key === " ") { e.preventDefault(); startLabeling(); }
     return;
@@ -282,6 +366,9 @@ for (const b of document.querySelectorAll("[data-choice]")) {
 for (const b of document.querySelectorAll("[data-speed]")) b.addEventListener("click", () => setSpeed(Number(b.dataset.speed)));
 $("play").addEventListener("click", togglePlay);
 $("intro-start").addEventListener("click", startLabeling);
+$("done").addEventListener("click", doneForNow);
+$("resume").addEventListener("click", resume);
+$("history").addEventListener("toggle", loadHistory);
 $("undo").addEventListener("click", undo);
 $("scrub").addEventListener("input", (e) => {
   const v = current() && current().left;

@@ -5,11 +5,11 @@ from __future__ import annotations
 from flask import Blueprint, abort, current_app, jsonify, render_template, request, url_for
 
 from app.config import Settings, iso_z
-from app.store import db, queries
+from app.store import db, history, queries
 from app.store.instructions import instruction_of
 from app.store.models import Pair, Run
 from app.web.auth import current_user
-from app.web.inputs import int_in, json_body
+from app.web.inputs import int_arg, int_in, json_body
 
 #: Longest answer time stored (a day); the server's own measure caps the page's anyway.
 MAX_RESPONSE_MS = 86_400_000
@@ -104,6 +104,20 @@ def undo(pair_id: str):
         abort(exc.status, exc.message)
     pair = db.session().get(Pair, pair_id, populate_existing=True)
     return jsonify(pair_public(pair, s.clip_fps, _swapped(pair_id)))
+
+
+@bp.get("/api/me/history")
+def my_history():
+    """My last answers, newest first: when, what I pressed (as shown to me), both clips as shown, and
+    whether I may still change it (undo window); plus today's summary."""
+    s = _settings()
+    limit = int_arg("limit", 1, 50, 10)
+    sess = db.session()
+    items = []
+    for lab, pair, pressed, can_change in history.recent_answers(sess, _me(), s.clock(), s.undo_seconds, limit):
+        items.append({**pair_public(pair, s.clip_fps, bool(lab.swapped)), "answered_at": iso_z(lab.created_at),
+                      "choice": pressed, "response_ms": lab.response_ms, "can_change": can_change})  # fmt: skip
+    return jsonify({"answers": items, "today": history.today_summary(sess, _me(), s.clock())})
 
 
 @bp.get("/api/me/progress")

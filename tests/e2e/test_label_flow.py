@@ -228,6 +228,16 @@ def test_keys_wait_for_watching_and_focused_controls_keep_their_keys(server, tmp
         with page.expect_response(lambda r: r.url.endswith(f"/api/pairs/{second}/label")) as resp:
             page.keyboard.press(" ")  # Space on a focused button presses it (not play/pause)
         assert resp.value.status == 201
+        page.click("#history summary")  # my last answers, as they were shown to me
+        page.wait_for_function("() => document.querySelectorAll('#history-list li').length === 2")
+        items = page.inner_text("#history-list")
+        assert "you chose Right" in items and "you chose Equal" in items and items.count("Change this answer") == 2
+        page.click("#done")
+        page.wait_for_selector("#summary:not([hidden])")
+        assert page.inner_text("#summary-text").startswith("Today: 2 labels") and page.is_hidden("#answers")
+        page.screenshot(path=str(tmp_path / "done_1280.png"), full_page=True)
+        page.click("#resume")
+        page.wait_for_selector("#summary", state="hidden")
         page.set_viewport_size({"width": 375, "height": 740})
         page.wait_for_timeout(300)
         page.screenshot(path=str(tmp_path / "stacked_375.png"), full_page=True)

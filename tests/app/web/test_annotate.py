@@ -145,3 +145,28 @@ def test_progress_counts_today_and_queue(client_as, add_pairs, send, clock):
     assert c.get("/api/me/progress").get_json() == {"done_today": 1, "done_total": 1, "queue_left": 2}
     clock.advance(24 * 3600)
     assert c.get("/api/me/progress").get_json()["done_today"] == 0
+
+
+def test_my_history_shows_what_i_pressed_as_shown_and_what_i_may_change(client_as, add_pairs, clock):
+    ids = add_pairs(3)
+    c = client_as(name="ann")
+    pressed = {}
+    for choice in ("left", "right", "skip"):
+        body = c.get("/api/pairs/next").get_json()
+        clock.advance(4)
+        pressed[body["pair_id"]] = (choice, body["left_url"])
+        assert c.post(f"/api/pairs/{body['pair_id']}/label", json={"choice": choice},
+                      headers={"X-CSRFToken": c.csrf}).status_code == 201  # fmt: skip
+        clock.advance(8)
+    h = c.get("/api/me/history").get_json()
+    assert [a["pair_id"] for a in h["answers"]] == list(reversed(list(pressed)))  # newest first
+    for a in h["answers"]:
+        choice, left_url = pressed[a["pair_id"]]
+        assert a["choice"] == choice and a["left_url"] == left_url  # as it was shown to me
+        assert a["response_ms"] == 4000
+    assert [a["can_change"] for a in h["answers"]] == [True, True, False]  # undo window 20 s
+    assert h["today"] == {"labels_today": 3, "median_response_ms": 4000}
+    assert set(pressed) == set(ids)
+    oldest = h["answers"][-1]["pair_id"]
+    assert c.post(f"/api/pairs/{oldest}/undo", headers={"X-CSRFToken": c.csrf}).status_code == 409  # too late
+    assert c.get("/api/me/history?limit=0").status_code == 400
