@@ -97,6 +97,29 @@ def fairness_table(rows: list[dict], curve: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def half_labels_table(rows: list[dict]) -> str:
+    """Each method at N labels minus pebble at 2N (or the nearest budget ≥ 2N), paired by seed: the paper's
+    label-efficiency claim. A seed's held-out pairs do not depend on the budget, so seeds pair across budgets."""
+    budgets = sorted({r["labels"] for r in rows})
+    targets = {n: next((b for b in budgets if b >= 2 * n), None) for n in budgets}
+    cols = [n for n in budgets if targets[n] is not None]
+    if not cols or not any(r["method"] == "pebble" for r in rows):
+        return ""
+    lines = ["| method | " + " | ".join(f"{n} vs pebble at {targets[n]}" for n in cols) + " |",
+             "|---|" + "---|" * len(cols)]  # fmt: skip
+    for m in [m for m in dict.fromkeys(r["method"] for r in rows) if m != "pebble"]:
+        cells = []
+        for n in cols:
+            mine = by_seed(rows, m, n, "accuracy")
+            base = by_seed(rows, "pebble", targets[n], "accuracy")
+            fake = [{"method": "x", "labels": 0, "seed": s, "accuracy": v} for s, v in mine.items()]
+            fake += [{"method": "base", "labels": 0, "seed": s, "accuracy": v} for s, v in base.items()]
+            d, lo, hi, k = paired(fake, "x", "base", 0, "accuracy")
+            cells.append("–" if math.isnan(d) else f"Δ {d:+.3f} [{lo:+.3f}, {hi:+.3f}] {verdict(lo, hi)}".rstrip())
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def write_outputs(rows: list[dict], curve: list[dict], out: Path, title: str = "", config: dict | None = None,
                   failures: list[str] | None = None) -> None:  # fmt: skip
     """Every output file, each written atomically."""
@@ -121,6 +144,12 @@ def write_outputs(rows: list[dict], curve: list[dict], out: Path, title: str = "
                                      ("fit_s", "s", ".1f")]), "",
               "Lowest train accuracy over seeds (students; teachers for ns/strapper):", "",
               _min_table(rows), ""]  # fmt: skip
+    half = half_labels_table(rows)
+    if half:
+        parts += ["## With half the labels: each method at N against pebble at 2N", "",
+                  "worse: the CI is below 0, the method needs more than half of pebble's labels; tie: it matches "
+                  "pebble with twice the labels (within the noise); beats: better than pebble with twice the labels.",
+                  "", half, ""]  # fmt: skip
     if curve:
         parts += ["## Self-training against pebble given as much training", "", fairness_table(rows, curve), ""]
     if failures:

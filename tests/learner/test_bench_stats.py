@@ -47,3 +47,23 @@ def test_table_marks_only_wins_outside_the_noise():
     assert "▼" in lines["bad"] and "**" not in lines["bad"]
     assert "**" not in lines["noisy"] and "▼" not in lines["noisy"]
     assert paired(rows, "noisy", "pebble", 50, "accuracy")[3] == 10
+
+
+def test_half_labels_table_pairs_each_method_at_n_with_pebble_at_2n():
+    from learner.bench.report import half_labels_table
+
+    rows = []
+    for seed in range(6):
+        rows += [{"method": "pebble", "labels": 50, "seed": seed, "accuracy": 0.70},
+                 {"method": "pebble", "labels": 100, "seed": seed, "accuracy": 0.80 + 0.01 * seed},
+                 {"method": "pebble", "labels": 200, "seed": seed, "accuracy": 0.85},
+                 {"method": "good", "labels": 50, "seed": seed, "accuracy": 0.90 + 0.01 * seed},
+                 {"method": "good", "labels": 100, "seed": seed, "accuracy": 0.75},
+                 {"method": "good", "labels": 200, "seed": seed, "accuracy": 0.86}]
+    table = half_labels_table(rows)
+    head, _, good = table.splitlines()
+    assert "50 vs pebble at 100" in head and "100 vs pebble at 200" in head and "200 vs" not in head
+    cells = [c.strip() for c in good.split("|")[2:-1]]
+    assert cells[0].startswith("Δ +0.100") and cells[0].endswith("beats")  # 0.90+s vs 0.80+s: exactly +0.1
+    assert cells[1].startswith("Δ -0.100") and cells[1].endswith("worse")
+    assert half_labels_table([r for r in rows if r["method"] != "pebble"]) == ""
