@@ -81,6 +81,12 @@ class RewardConfig:
 #: ~400 updates (0.926 at 400, 0.913 at 800, 0.845 at 3200).
 REWARD_SCHEDULES: dict[str, tuple[int, float]] = {"dmc": (800, 200.0), "metaworld": (800, 100.0)}
 
+#: The reward nets the schedule was chosen with, and the ``cpu`` preset's: 3 × 64×2, batch 64 (the paper's
+#: 3 × 256×3, batch 128 make one strapper fit of 2 × 800 updates take 10-20 minutes on 2 cores).
+CPU_REWARD_NETS = {"reward_hidden_dim": 64, "reward_hidden_depth": 2, "reward_batch_size": 64}
+#: Unlabeled pairs per labeled pair in a minibatch on CPUs: SURF's yaml (its README and the paper: 4).
+CPU_SEMI_MU = 1
+
 
 def reward_schedule(family: str) -> tuple[int, float]:
     """(updates, epochs) of ``family``'s schedule (see :data:`REWARD_SCHEDULES`)."""
@@ -232,12 +238,14 @@ def preset(name: str, env: str) -> RunConfig:
         )
         return RunConfig(loop=loop, sac=sac, reward=reward)
     # cpu: networks small enough for ~50 env steps/s on 2 cores, and a schedule that spends a budget
-    # of 100 labels within a 50k-step run (11 sessions of 10 from step 6,000 on).
+    # of 100 labels within a 50k-step run (11 sessions of 10 from step 6,000 on). The reward nets are the
+    # ones the schedule was validated with (the benchmark's).
     sac = SACConfig(hidden_dim=256, hidden_depth=2, batch_size=256, lr=3e-4 if metaworld else 5e-4)
     loop = LoopConfig(
         env=env, steps=50_000, unsup_steps=5000, feedback_every=4000, budget=100, queries_per_session=10,
     )
-    return RunConfig(loop=loop, sac=sac, reward=reward)
+    return RunConfig(loop=loop, sac=sac, reward=replace(reward, **CPU_REWARD_NETS),
+                     semi=SemiConfig(semi_mu=CPU_SEMI_MU))
 
 
 def parse_value(value: str, typ):

@@ -29,7 +29,14 @@ from learner.bench.pairs_jsonl import read_pairs
 from learner.bench.pool import PoolConfig, default_config, get_pool
 from learner.bench.runner import Runner, make_runner
 from learner.bench.split import Split, file_split, pool_split
-from learner.config import RewardConfig, SemiConfig, reward_schedule, schedule_updates
+from learner.config import (
+    CPU_REWARD_NETS,
+    CPU_SEMI_MU,
+    RewardConfig,
+    SemiConfig,
+    reward_schedule,
+    schedule_updates,
+)
 from learner.envs import ENVS
 from learner.reward_model import RewardEnsemble
 from learner.semi import METHODS, train_reward, unlabeled_ratio_for
@@ -45,11 +52,10 @@ SELF_TRAINING = ("ns", "strapper")
 class BenchConfig:
     """Settings of one reward benchmark: the CPU-size tier by default (see docs/benchmarks.md)."""
 
-    reward: RewardConfig = field(default_factory=lambda: RewardConfig(
-        reward_hidden_dim=64, reward_hidden_depth=2, reward_batch_size=64))
+    reward: RewardConfig = field(default_factory=lambda: RewardConfig(**CPU_REWARD_NETS))
     """Reward nets: 3 members (paper), 64×2, batch 64 (the paper's 256×3, batch 128 is the size-check tier).
     ``reward_updates`` / ``reward_update_epochs`` 0: the env family's schedule (``config.REWARD_SCHEDULES``)."""
-    semi: SemiConfig = field(default_factory=lambda: SemiConfig(semi_mu=1))
+    semi: SemiConfig = field(default_factory=lambda: SemiConfig(semi_mu=CPU_SEMI_MU))
     """SSL knobs: SURF / STRAPPER defaults, but μ = 1 unlabeled per labeled pair in a minibatch (SURF's
     yaml; its README has 4, the size-check tier's) so the main tier fits the machine."""
     pool: PoolConfig | None = None

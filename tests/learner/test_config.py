@@ -61,3 +61,19 @@ def test_light_name_lists_match_the_registries():
 
     assert ENV_NAMES == tuple(ENVS)
     assert LOOP_METHODS == LOOP and set(LOOP_METHODS) == set(METHODS) | {"sac"}
+
+
+def test_cpu_preset_learns_rewards_with_the_nets_its_schedule_was_chosen_with():
+    from learner.bench.reward import BenchConfig
+
+    for env in ("walker_walk", "button-press"):
+        cfg = preset("cpu", env)
+        bench = BenchConfig()
+        for key in ("reward_hidden_dim", "reward_hidden_depth", "reward_batch_size", "reward_ensemble_size"):
+            assert getattr(cfg.reward, key) == getattr(bench.reward, key)
+        assert cfg.semi.semi_mu == bench.semi.semi_mu == 1
+        assert (cfg.reward.reward_updates, cfg.reward.reward_update_epochs) == {
+            "walker_walk": (800, 200.0), "button-press": (800, 100.0)}[env]
+    paper = preset("paper", "walker_walk")
+    assert (paper.reward.reward_hidden_dim, paper.reward.reward_hidden_depth, paper.reward.reward_batch_size) == (
+        256, 3, 128)
