@@ -185,6 +185,17 @@ def test_label_three_pairs_with_keyboard(server, tmp_path):
     assert [(r[0], p) for r, p in zip(rows, pressed, strict=True)] == list(zip(seen, ["left", "right", "equal"],
                                                                                strict=True))  # fmt: skip
     assert all(r[2] is not None and r[2] >= 0 for r in rows)
+    # The export after a browser session: every human label says how it was shown, both ways occur here.
+    import json
+
+    from app.store.datasets import export_lines
+
+    engine = db.make_engine(f"sqlite:///{server['db']}")
+    with Session(engine) as s:
+        lines = [json.loads(x) for x in export_lines(s, "e2e", "human")]
+    engine.dispose()
+    assert len(lines) == 3 and {x["swapped"] for x in lines} == {True, False}
+    assert [x["label"] for x in sorted(lines, key=lambda x: seen.index(x["pair_id"]))] == [r[1] for r in rows]
     print("screenshots in", tmp_path)
 
 
