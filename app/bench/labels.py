@@ -3,6 +3,8 @@
 ``python -m app.bench.labels --annotators 20 --seconds 60 --out DIR`` starts the app under waitress on a
 temp SQLite file, lets each simulated annotator loop next-pair → label, and writes ``DIR/labels_load.json``
 with p50/p95 latency of both calls and whether any label was lost (201 without a row) or doubled.
+Saturating by default (each annotator asks again at once); ``--pace S`` has each one answer every S
+seconds (starts spread over the first S), the load of real people.
 """
 
 from __future__ import annotations
@@ -65,7 +67,8 @@ def _seed(engine, n_pairs: int) -> None:
         s.commit()
 
 
-def _annotator(base: str, name: str, password: str, until: float, out: dict) -> None:
+def _annotator(base: str, name: str, password: str, until: float, out: dict, pace: float = 0.0,
+               offset: float = 0.0) -> None:  # fmt: skip
     opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(http.cookiejar.CookieJar()))
     token = re.search(
         r'name="csrf_token" value="([^"]+)"', opener.open(base + "/login").read().decode()
@@ -78,7 +81,11 @@ def _annotator(base: str, name: str, password: str, until: float, out: dict) -> 
     token = re.search(r'name="csrf-token" content="([^"]+)"', opener.open(base + "/").read().decode()).group(
         1
     )
+    due = time.time() + offset
     while time.time() < until:
+        if pace:
+            time.sleep(max(0.0, due - time.time()))
+            due += pace
         t0 = time.perf_counter()
         resp = opener.open(base + "/api/pairs/next")
         out["next"].append(time.perf_counter() - t0)
@@ -100,14 +107,14 @@ def _annotator(base: str, name: str, password: str, until: float, out: dict) -> 
         out["codes"].append(code)
 
 
-def run(annotators: int, seconds: float, out_dir: Path) -> dict:
-    """Run the load check and return (and write) its summary."""
+def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0) -> dict:
+    """Run the load check and return (and write) its summary (``pace`` > 0: one label per ``pace`` s each)."""
     from waitress import create_server
 
     inst = Path(tempfile.mkdtemp(prefix="preflab-load-"))
     app = create_app(Settings(instance_path=inst, secret_key="load"))
     engine = app.extensions["preflab.engine"]
-    _seed(engine, 200_000 if seconds > 30 else 50_000)
+    _seed(engine, 200_000 if seconds > 30 and not pace else 50_000)
     passwords = {f"a{i}": db.transact(engine, create_user, f"a{i}", "annotator") for i in range(annotators)}
     srv = create_server(app, host="127.0.0.1", port=0, threads=8)
     threading.Thread(target=srv.run, daemon=True).start()
@@ -115,7 +122,8 @@ def run(annotators: int, seconds: float, out_dir: Path) -> dict:
     out: dict[str, list] = {"next": [], "label": [], "codes": []}
     until = time.time() + seconds
     threads = [
-        threading.Thread(target=_annotator, args=(base, n, p, until, out)) for n, p in passwords.items()
+        threading.Thread(target=_annotator, args=(base, n, p, until, out, pace, pace * i / annotators))
+        for i, (n, p) in enumerate(passwords.items())
     ]
     for t in threads:
         t.start()
@@ -136,6 +144,7 @@ def run(annotators: int, seconds: float, out_dir: Path) -> dict:
     summary = {
         "annotators": annotators,
         "seconds": seconds,
+        "pace_s": pace,
         "labels_201": out["codes"].count(201),
         "label_rows": rows,
         "non_201": sorted(set(c for c in out["codes"] if c != 201)),
@@ -147,7 +156,8 @@ def run(annotators: int, seconds: float, out_dir: Path) -> dict:
         "lost": out["codes"].count(201) - rows,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "labels_load.json").write_text(json.dumps(summary, indent=2) + "\n")
+    name = f"labels_paced_{pace:g}s.json" if pace else "labels_load.json"
+    (out_dir / name).write_text(json.dumps(summary, indent=2) + "\n")
     engine.dispose()
     return summary
 
@@ -157,5 +167,8 @@ if __name__ == "__main__":
     ap.add_argument("--annotators", type=int, default=20)
     ap.add_argument("--seconds", type=float, default=60)
     ap.add_argument("--out", type=Path, default=Path("bench-out"))
+    ap.add_argument("--pace", type=float, default=0.0, help="seconds between one annotator's labels (0: saturate)")
     args = ap.parse_args()
-    print(json.dumps(run(args.annotators, args.seconds, args.out), indent=2))
+    if args.pace < 0 or args.annotators < 1 or args.seconds <= 0:
+        ap.error("--pace must be >= 0, --annotators >= 1, --seconds > 0")
+    print(json.dumps(run(args.annotators, args.seconds, args.out, args.pace), indent=2))
