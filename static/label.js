@@ -1,4 +1,5 @@
 // The labeling page: two clips played in sync, answers by button or key, next pair preloaded, undo.
+import { button } from "./ui.js";
 const $ = (id) => document.getElementById(id);
 const csrf = document.querySelector('meta[name="csrf-token"]').content;
 const root = $("labeler");
@@ -265,13 +266,6 @@ async function loadHistory() {
   }));
 }
 
-function button(text, onClick) {
-  const b = document.createElement("button");
-  b.type = "button";
-  b.textContent = text;
-  b.addEventListener("click", onClick);
-  return b;
-}
 
 async function changeAnswer(pairId) {
   if (busy) return;

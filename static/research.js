@@ -1,4 +1,5 @@
 // Researcher dashboard: runs table and controls, live curves from Metric rows, pseudo-labels, agreement.
+import { button } from "./ui.js";
 const $ = (id) => document.getElementById(id);
 const csrf = document.querySelector('meta[name="csrf-token"]').content;
 const POLL_MS = 5000;
@@ -19,13 +20,6 @@ async function api(method, url, body, raw) {
 
 function cell(text) { const td = document.createElement("td"); td.textContent = text; return td; }
 
-function button(label, onClick) {
-  const b = document.createElement("button");
-  b.type = "button";
-  b.textContent = label;
-  b.addEventListener("click", onClick);
-  return b;
-}
 
 async function loadRuns() {
   const { status, data } = await api("GET", "/api/runs");

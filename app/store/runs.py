@@ -65,8 +65,7 @@ def create_run(
     """Add a run in status ``created`` (the supervisor starts it once it is set to ``running``)."""
     if teacher not in TEACHERS:
         raise QueueError(400, f"teacher must be one of {', '.join(TEACHERS)}")
-    if instruction is not None and (not isinstance(instruction, str) or len(instruction.strip()) > MAX_CHARS):
-        raise QueueError(400, f"instruction must be text of at most {MAX_CHARS} characters")
+    _check_instruction(instruction)
     try:
         config_json = json.dumps(config, sort_keys=True, allow_nan=False)
     except ValueError as exc:
@@ -90,13 +89,17 @@ def create_run(
 _UNSET = object()
 
 
+def _check_instruction(text: object) -> None:
+    if text is not None and (not isinstance(text, str) or len(text.strip()) > MAX_CHARS):
+        raise QueueError(400, f"instruction must be text of at most {MAX_CHARS} characters")
+
+
 def set_labeling(s: Session, run_id: str, now: datetime, instruction: object = _UNSET,
                  watch_first: object = _UNSET) -> Run:  # fmt: skip
     """Change how a run is labeled: its instruction (empty or None: the env's default) and whether
     answers wait until both clips have played once; a field not given stays. 404 unknown run."""
-    if instruction is not _UNSET and instruction is not None and (
-            not isinstance(instruction, str) or len(instruction.strip()) > MAX_CHARS):  # fmt: skip
-        raise QueueError(400, f"instruction must be text of at most {MAX_CHARS} characters")
+    if instruction is not _UNSET:
+        _check_instruction(instruction)
     if watch_first is not _UNSET and not isinstance(watch_first, bool):
         raise QueueError(400, "watch_first must be true or false")
     run = s.get(Run, run_id)
