@@ -27,12 +27,10 @@ def _me() -> int:
     return user.id
 
 
-def _clip_urls(pair: Pair, side: str) -> dict[str, str | None]:
-    mp4, webm = getattr(pair, f"{side}_clip"), getattr(pair, f"{side}_clip_webm")
-    return {
-        f"{side}_url": url_for("media.clip", name=mp4) if mp4 else None,
-        f"{side}_webm_url": url_for("media.clip", name=webm) if webm else None,
-    }
+def _clip_urls(pair: Pair, side: str) -> tuple[str | None, str | None]:
+    """(MP4, WebM) URLs of one side's clips."""
+    names = getattr(pair, f"{side}_clip"), getattr(pair, f"{side}_clip_webm")
+    return tuple(url_for("media.clip", name=n) if n else None for n in names)  # type: ignore[return-value]
 
 
 def _swapped(pair_id: str) -> bool:
@@ -42,12 +40,13 @@ def _swapped(pair_id: str) -> bool:
 def pair_public(pair: Pair, fps: int, swapped: bool = False) -> dict:
     """What an annotator may see of a pair: clips (in the order shown to them) and timing, never
     rewards, metadata or whether the sides were swapped."""
-    shown_left, shown_right = ("right", "left") if swapped else ("left", "right")
-    left, right = _clip_urls(pair, shown_left), _clip_urls(pair, shown_right)
+    left, right = _clip_urls(pair, "left"), _clip_urls(pair, "right")
+    if swapped:
+        left, right = right, left
     return {
         "pair_id": pair.id,
-        "left_url": left[f"{shown_left}_url"], "left_webm_url": left[f"{shown_left}_webm_url"],
-        "right_url": right[f"{shown_right}_url"], "right_webm_url": right[f"{shown_right}_webm_url"],
+        "left_url": left[0], "left_webm_url": left[1],
+        "right_url": right[0], "right_webm_url": right[1],
         "segment_length": pair.segment_length,
         "fps": pair.fps or fps,
         "reserved_until": iso_z(pair.reserved_until) if pair.reserved_until else None,
