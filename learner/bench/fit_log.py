@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from learner.bench.report import atomic_write_text
+
 JOURNAL = "fits.jsonl"
 
 
@@ -61,11 +63,8 @@ class FitLog:
             self._rewrite({"fingerprint": print_})
 
     def _rewrite(self, head: dict) -> None:
-        tmp = self.path.with_name(f".{JOURNAL}.tmp")
         recs = [json.dumps({"key": list(k), "result": r}, default=_plain) for k, r in self.done.items()]
-        lines = [json.dumps(head), *recs]
-        tmp.write_text("\n".join(lines) + "\n")
-        tmp.replace(self.path)
+        atomic_write_text(self.path, "\n".join([json.dumps(head), *recs]) + "\n")
 
     def add(self, key: tuple, result: dict) -> None:
         """Record one finished fit, on disk before returning."""
