@@ -182,6 +182,18 @@ class LoopConfig:
     """Newest checkpoints kept on disk."""
     poll_every: int = 50
     """Env steps between polls for a person's answers while queries are outstanding."""
+    ask_early: bool = False
+    """Under a person: post the next session as soon as fewer than ``ask_early_below`` queries wait for a
+    first answer, instead of at the next ``feedback_every`` point, so annotators are not left waiting
+    (the app turns it on for human runs). Scripted teachers answer at once and are never asked early."""
+    ask_early_below: int = 3
+    """Queries still unanswered when the next session is posted early (at most ``queries_per_session``):
+    render lead for the next pairs."""
+    ask_check_every: int = 10
+    """Env steps between looks at the queue for ``ask_early`` (one small SQL count under the app)."""
+    fit_in_background: bool = False
+    """Fit the reward model in a thread on a copy while the agent keeps stepping, polling and asking (the
+    app turns it on for human runs, with ``ask_early``). Off by default: results would depend on timing."""
     unsup_k: int = 5
     """k of the k-NN state-entropy estimate (PEBBLE)."""
     threads: int = 0

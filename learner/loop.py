@@ -21,6 +21,7 @@ from learner.config import RunConfig, schedule_updates
 from learner.envs import make_env
 from learner.loop_state import restore, save
 from learner.metrics import MetricsSink, NullSink
+from learner.person import BackgroundFit, queue_running_dry, take_back_withdrawn
 from learner.queries import select_queries
 from learner.replay import ReplayBuffer
 from learner.reward_model import RewardEnsemble
@@ -96,6 +97,8 @@ class Learner:
         self.entropy_reward = StateEntropyReward(k=lc.unsup_k)
         self.labeled: PairBatch | None = None
         self.labels = np.zeros(0, np.float32)
+        self.labeled_ids: list[str] = []  # the query id of each labeled row (withdrawals name them)
+        self.labels_withdrawn = 0  # answers taken back after delivery (their annotator was excluded)
         self.pending: dict[str, PairBatch] = {}  # query id -> the one pair asked, until answered
         # Counters (all part of a checkpoint).
         self.step_count = 0
@@ -111,6 +114,7 @@ class Learner:
         self.last_accuracy = math.nan
         self.obs = self.env.reset(seed=lc.seed)
         self.timings = {"update": 0.0, "feedback": 0.0, "env": 0.0}
+        self._fit_job: BackgroundFit | None = None  # fit_in_background: the fit running now
 
     # ----- phases -----
 
@@ -124,6 +128,20 @@ class Learner:
     def outstanding(self) -> int:
         """Queries asked but not answered yet."""
         return len(self.pending)
+
+    @property
+    def next_ask_step(self) -> int | None:
+        """The env step at which the next session's queries will be posted if nothing is outstanding
+        (None once the budget is spent): what the labeling page tells a person who finds no pair."""
+        lc = self.cfg.loop
+        if not self.uses_feedback or self.labels_asked >= lc.budget:
+            return None
+        s = self.step_count
+        if s <= self.learning_starts:
+            return self.learning_starts
+        if lc.ask_early and self.sessions:
+            return s + (-s) % max(1, lc.ask_check_every)
+        return s + (-(s - self.learning_starts)) % lc.feedback_every
 
     def _act(self) -> np.ndarray:
         if self.step_count < self.cfg.loop.seed_steps:
@@ -172,6 +190,7 @@ class Learner:
         y = np.array([v for _, v in answers], np.float32)
         self.labeled = pairs if self.labeled is None else concat_pairs([self.labeled, pairs])
         self.labels = np.concatenate([self.labels, y])
+        self.labeled_ids += [qid for qid, _ in answers]
         self.labels_used += len(y)
         self.unfitted += len(y)
         return len(y)
@@ -189,8 +208,8 @@ class Learner:
         sides = [self.buffer.segments(seg.starts - m, self.seg_len) for seg in (pairs.left, pairs.right)]
         return PairBatch(*sides)
 
-    def train_reward(self) -> dict:
-        """Fit the reward ensemble on the labels so far with the configured method, then relabel."""
+    def _fit_args(self) -> tuple:
+        """``train_reward``'s arguments after the model: the labels so far, unlabeled pairs drawn now."""
         lc = self.cfg.loop
         assert self.reward_model is not None and self.labeled is not None
         unlabeled = None
@@ -198,35 +217,83 @@ class Learner:
             n_u = unlabeled_ratio_for(lc.budget, self.cfg.semi) * len(self.labels)
             unlabeled = self.buffer.sample_pairs(n_u, self.seg_len, self.rng, lc.query_recent_episodes)
         n_labels = int((~np.isnan(self.labels)).sum())
-        fit = train_reward(lc.method, self.reward_model, self.labeled, self.labels, unlabeled, self.cfg.semi,
-                           self.rng, margin=lc.crop_margin, updates=schedule_updates(n_labels, self.cfg.reward))
+        return (self.labeled, self.labels.copy(), unlabeled, self.cfg.semi), \
+            {"margin": lc.crop_margin, "updates": schedule_updates(n_labels, self.cfg.reward)}
+
+    def train_reward(self) -> dict:
+        """Fit the reward ensemble on the labels so far with the configured method, then relabel."""
+        args, kwargs = self._fit_args()
+        fit = train_reward(self.cfg.loop.method, self.reward_model, *args, self.rng, **kwargs)
+        return self._fitted(fit, self.unfitted, len(args[1]))
+
+    def _fitted(self, fit: dict, n_answers: int, n_labels: int) -> dict:
+        """After a fit on ``n_labels`` answers: relabel the buffer, measure held-out accuracy, count; the
+        feedback record's info (its ``labels_used``: the labels this fit saw)."""
         self.buffer.relabel(self.reward_model.predict)
-        held = self.buffer.sample_pairs(lc.eval_pairs, lc.segment_length, self.rng)
+        held = self.buffer.sample_pairs(self.cfg.loop.eval_pairs, self.cfg.loop.segment_length, self.rng)
         self.last_accuracy = self.reward_model.accuracy(held, self.oracle.label(held))
         self.fits += 1
-        self.unfitted = 0
-        return {**fit, "reward_accuracy": self.last_accuracy, "labels_used": self.labels_used}
+        self.unfitted = max(0, self.unfitted - n_answers)
+        return {**fit, "reward_accuracy": self.last_accuracy, "labels_used": n_labels,
+                "labels_withdrawn": self.labels_withdrawn}
+
+    def _start_or_finish_background_fit(self, due: bool) -> dict | None:
+        """``fit_in_background``: start a fit when one is ``due`` and none runs; the info once one is done."""
+        job = self._fit_job
+        if job is not None and job.done:
+            self._fit_job = None
+            self.reward_model = job.model
+            return self._fitted(job.result(), job.n_answers, job.n_labels)
+        if due and job is None:
+            args, kwargs = self._fit_args()
+            seed = int(self.rng.integers(2**31))  # its own RNG: the loop's stays on this thread
+            self._fit_job = BackgroundFit(self.reward_model, self.unfitted, self.cfg.loop.method, *args,
+                                          np.random.default_rng(seed), **kwargs)  # fmt: skip
+            self._fit_job.n_labels = len(args[1])
+        return None
 
     def _feedback(self) -> None:
         lc = self.cfg.loop
         s = self.step_count
         at_session = s >= self.learning_starts and (s - self.learning_starts) % lc.feedback_every == 0
-        if at_session and self.labels_asked < lc.budget and not self.pending:
+        if self.labels_asked < lc.budget and ((at_session and not self.pending) or queue_running_dry(self, s)):
             self.ask()
             self.sink.write({"event": "waiting", "env_step": s, "outstanding": self.outstanding})
+        if self.labeled is not None and (at_session or s % lc.poll_every == 0):
+            take_back_withdrawn(self)
         if self.pending and (at_session or s % lc.poll_every == 0):
             if self.collect() and self.pending:
                 self.sink.write({"event": "waiting", "env_step": s, "outstanding": self.outstanding})
-        # Refit once a session is fully answered, or at a session point with some answers waiting.
-        if self.unfitted and (not self.pending or at_session):
-            first = self.fits == 0
-            info = self.train_reward()
+        # Refit once a session is fully answered (or a session's worth of answers is in, when sessions
+        # overlap because they were asked early), or at a session point with some answers waiting.
+        full = not self.pending or self.unfitted >= lc.queries_per_session
+        due = bool(self.unfitted and self.labeled is not None and (full or at_session))
+        first = self.fits == 0
+        if lc.fit_in_background:
+            info = self._start_or_finish_background_fit(due)
+        else:
+            info = self.train_reward() if due else None
+        if info is not None:
             self.sink.write({"event": "feedback", "env_step": s, **_jsonable(info)})
             if first:
-                # PEBBLE: forget the entropy-trained critic, then catch up on the learned reward.
-                self.agent.reset_critic()
-                for _ in range(lc.reset_update):
-                    self._update()
+                self._after_first_fit()
+
+    def _after_first_fit(self) -> None:
+        """PEBBLE: forget the entropy-trained critic, then catch up on the learned reward."""
+        self.agent.reset_critic()
+        for _ in range(self.cfg.loop.reset_update):
+            self._update()
+
+    def finish_background_fit(self) -> None:
+        """Wait for a running background fit and apply it (the end of a run; tests)."""
+        if self._fit_job is not None:
+            self._fit_job.result(wait=True)
+            first = self.fits == 0
+            info = self._start_or_finish_background_fit(due=False)
+            if info is not None:
+                self.sink.write({"event": "feedback", "env_step": self.step_count, **_jsonable(info)})
+                if first:
+                    self._after_first_fit()
 
     # ----- the loop -----
 
@@ -287,6 +354,8 @@ class Learner:
                 progress(1)
             if self.checkpoint_dir is not None and every and self.step_count % every == 0:
                 self.save_checkpoint()
+        if self.step_count >= self.cfg.loop.steps:
+            self.finish_background_fit()  # the run is over: its last answers still reach the model
         if self.checkpoint_dir is not None:
             self.save_checkpoint()
 

@@ -70,7 +70,8 @@ def save(learner: Learner, root: str | Path) -> Path:
         arrays.update(_pairs_to_arrays("pending.", concat_pairs([learner.pending[q] for q in pending_ids])))
     state = {name: getattr(learner, name) for name in _COUNTERS}
     state.update({
-        "pending_ids": pending_ids, "rng": learner.rng.bit_generator.state,
+        "pending_ids": pending_ids, "labeled_ids": list(learner.labeled_ids),
+        "labels_withdrawn": learner.labels_withdrawn, "rng": learner.rng.bit_generator.state,
         "oracle_rng": learner.oracle.rng.bit_generator.state, "teacher": learner.teacher.state_dict(),
         "entropy_stats": vars(learner.entropy_reward.stats), "config": learner.cfg.as_dict(),
     })
@@ -98,6 +99,9 @@ def restore(learner: Learner, path: str | Path) -> None:
         if pending is not None else {}
     for name in _COUNTERS:
         setattr(learner, name, state[name])
+    # Checkpoints from before withdrawals existed: ids unknown, so nothing there can be withdrawn.
+    learner.labeled_ids = list(state.get("labeled_ids", [""] * len(learner.labels)))
+    learner.labels_withdrawn = int(state.get("labels_withdrawn", 0))
     learner.last_accuracy = float("nan") if state["last_accuracy"] is None else state["last_accuracy"]
     learner.rng.bit_generator.state = state["rng"]
     learner.oracle.rng.bit_generator.state = state["oracle_rng"]

@@ -161,6 +161,10 @@ class QueryTeacher(Protocol):
         """The arrays of queries the caller does not hold (posted just before a crash, say)."""
         ...
 
+    # Optional: ``unanswered() -> int | None``, queries nobody has answered yet (None: the teacher
+    # answers by itself), read by ``LoopConfig.ask_early``; ``withdrawn() -> list[str]``, queries whose
+    # delivered answer no longer stands (each once): the loop drops it and waits for a new one.
+
     def state_dict(self) -> dict: ...
 
     def load_state_dict(self, state: dict) -> None: ...

@@ -77,12 +77,18 @@ async function fillDeck() {
   if (deck.length === 0) showEmpty();
 }
 
-function showEmpty() {
+// No pair: say why (from the learner's schedule) and ask again when the server says it is worth it.
+async function showEmpty() {
   if (paused) return;
   $("empty").hidden = false;
   $("clips").hidden = $("transport").hidden = $("answers").hidden = true;
   clearTimeout(emptyTimer);
-  emptyTimer = setTimeout(() => fillDeck(), 4000);
+  const { status, data } = await api("GET", "/api/queue/why");
+  const ok = status === 200 && data;
+  $("empty-why").textContent = ok ? data.message : "No pairs are waiting for you right now.";
+  root.dataset.emptyReason = ok ? data.reason : "";
+  const wait = ok ? Math.min(30, Math.max(2, Number(data.retry_after_s) || 4)) : 4;
+  emptyTimer = setTimeout(() => fillDeck(), wait * 1000);
 }
 
 // The task in full before the first pair of a session (and whenever it changes), then one line above the clips.
@@ -297,7 +303,8 @@ async function doneForNow() {
   if (status !== 200) return;
   const t = data.today;
   const pace = t.median_response_ms === null ? "" : `, median ${(t.median_response_ms / 1000).toFixed(1)} s per label`;
-  $("summary-text").textContent = `Today: ${t.labels_today} label${t.labels_today === 1 ? "" : "s"}${pace}. Thank you!`;
+  const gold = t.gold_answered ? ` Check pairs (known answer): ${Math.round(100 * t.gold_accuracy)} % of ${t.gold_answered} as expected.` : "";
+  $("summary-text").textContent = `Today: ${t.labels_today} label${t.labels_today === 1 ? "" : "s"}${pace}.${gold} Thank you!`;
   paused = true;
   for (const v of videos()) v.pause();
   $("summary").hidden = false;

@@ -30,6 +30,10 @@ async function loadRuns() {
   if (mine && instructionShown === null) {
     $("instruction").value = instructionShown = mine.instruction;
     $("watch-first").checked = mine.watch_first;
+    $("gold-first").value = mine.gold_first;
+    $("gold-pass").value = mine.gold_pass;
+    $("gold-rate").value = +(mine.gold_rate * 100).toFixed(2);
+    $("gold-margin").value = +(mine.gold_margin * 100).toFixed(2);
   }
   // Open on the run that is training (the newest of them), else the newest run.
   const running = data.find((r) => r.status === "running");
@@ -63,7 +67,8 @@ function runRow(run) {
     button("Plot", () => selectRun(run.run_id)),
   );
   tr.append(cell(run.run_id), cell(run.env), cell(run.method), tdTeacher, status,
-    cell(`${run.labels_used} / ${run.budget}`), cell(run.env_steps.toLocaleString()), actions);
+    cell(`${run.labels_used} / ${run.budget}` + (run.labels_withdrawn ? ` (${run.labels_withdrawn} withdrawn)` : "")),
+    cell(run.env_steps.toLocaleString()), actions);
   return tr;
 }
 
@@ -178,7 +183,22 @@ function showAgreement(a) {
     tr.append(cell(r.annotator), cell(r.labels), cell(pct(r.peer_agreement)),
       cell(`${pct(r.oracle_agreement)} (${r.oracle_checked})`),
       cell(r.median_response_ms === null ? "—" : `${(r.median_response_ms / 1000).toFixed(1)} s`),
-      cell(pct(r.skip_rate)), cell(pct(r.left_rate)));
+      cell(pct(r.skip_rate)), cell(pct(r.left_rate)),
+      cell(r.gold_answered ? `${pct(r.gold_accuracy)} (${r.gold_right}/${r.gold_answered})` : "—"),
+      cell(r.excluded ? "excluded" : (r.qualification || "—")));
+    const td = document.createElement("td");
+    if (r.excluded !== undefined) {
+      const action = r.excluded ? "include" : "exclude";
+      td.append(button(r.excluded ? "Let in again" : "Exclude", async () => {
+        if (action === "exclude" && !confirm(`Exclude ${r.annotator}? Their labels stop reaching the learner.`)) return;
+        const res = await api("POST", `/api/annotators/${encodeURIComponent(r.annotator)}/${action}`);
+        $("run-status").textContent = res.status === 200
+          ? (res.data.excluded ? `${r.annotator} excluded: ${res.data.labels_flagged} labels flagged, ${res.data.pairs_reopened} pairs back in the queue.` : `${r.annotator} may label again.`)
+          : res.data.error;
+        refresh();
+      }));
+    }
+    tr.append(td);
     return tr;
   }));
 }
@@ -186,7 +206,9 @@ function showAgreement(a) {
 $("instruction-form").addEventListener("submit", async (e) => {
   e.preventDefault();
   const { status, data } = await api("PUT", `/api/runs/${encodeURIComponent(selected)}/labeling`,
-    { instruction: $("instruction").value, watch_first: $("watch-first").checked });
+    { instruction: $("instruction").value, watch_first: $("watch-first").checked,
+      gold_first: Number($("gold-first").value), gold_pass: Number($("gold-pass").value),
+      gold_rate: Number($("gold-rate").value) / 100, gold_margin: Number($("gold-margin").value) / 100 });
   $("run-status").textContent = status < 300 ? `Run ${data.run_id}: annotators now read "${data.instruction}".` : data.error;
   instructionShown = null;
   loadRuns();

@@ -135,13 +135,18 @@ class Client:
     def runs(self) -> list[dict]:
         return self.call("GET", "/api/runs").json()
 
-    def wait_for_pair(self, timeout: float = 600.0, poll_s: float = 0.2) -> tuple[dict | None, float]:
-        """Ask for the next pair until a 200; returns (pair, seconds waited)."""
+    def wait_for_pair(
+        self, timeout: float = 600.0, poll_s: float = 0.2, reasons: list[str] | None = None
+    ) -> tuple[dict | None, float]:
+        """Ask for the next pair until a 200; returns (pair, seconds waited). With ``reasons``, appends
+        the page's explanation (``/api/queue/why``) the first time a wait finds the queue empty."""
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             r = self.call("GET", "/api/pairs/next")
             if r.status_code == 200:
                 return r.json(), time.monotonic() - t0
+            if reasons is not None and time.monotonic() - t0 < poll_s:
+                reasons.append(self.call("GET", "/api/queue/why").json()["reason"])
             time.sleep(poll_s)
         return None, time.monotonic() - t0
 
@@ -155,6 +160,14 @@ def wait_for(pred, timeout: float = 180.0, every: float = 0.3, what: str = "cond
             return value
         time.sleep(every)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+def no_gold(researcher: Client) -> None:
+    """Turn gold pairs off on every run: a scripted annotator answering blindly would not qualify."""
+    for run in researcher.runs():
+        r = researcher.call("PUT", f"/api/runs/{run['run_id']}/labeling",
+                            {"gold_first": 0, "gold_pass": 0, "gold_rate": 0})  # fmt: skip
+        r.raise_for_status()
 
 
 def add_annotator(researcher: Client, name: str) -> str:
@@ -185,25 +198,32 @@ def simulate(
     seconds: float = 180.0,
     interval_s: float = 2.0,
     sets: tuple[str, ...] = TINY_SETS,
+    ask_early: bool = True,
 ) -> dict:
-    """Run the benchmark; returns (and writes to ``out/serve.json``) the numbers."""
+    """Run the benchmark; returns (and writes to ``out/serve.json``) the numbers. ``ask_early=False``
+    is the learner before issue 12: the next session only at a ``feedback_every`` point, fits in the
+    loop's thread (``fit_in_background`` off too)."""
     out.mkdir(parents=True, exist_ok=True)
+    flag = str(ask_early).lower()
+    sets = (*sets, f"ask_early={flag}", f"fit_in_background={flag}")
     inst = out / "instance"
     args = ["--env", env, "--method", method, "--teacher", "human", "--undo-seconds", "2"]
     for s in sets:
         args += ["--set", s]
     srv = ServeProcess(inst, args).start()
     waits: list[float] = []
+    reasons: list[str] = []
     samples: list[tuple[float, int]] = []
     labels = 0
     try:
         researcher = Client(srv.url).login("researcher", srv.password)
+        no_gold(researcher)  # this measures the learner's schedule, not a scripted annotator's qualification
         ann = Client(srv.url).login("bench", add_annotator(researcher, "bench"))
         t_start = time.monotonic()
         first_pair_at = None
         while time.monotonic() - t_start < seconds:
             t_ask = time.monotonic()
-            pair, waited = ann.wait_for_pair(timeout=max(1.0, seconds - (t_ask - t_start)))
+            pair, waited = ann.wait_for_pair(timeout=max(1.0, seconds - (t_ask - t_start)), reasons=reasons)
             run = researcher.runs()[0]
             samples.append((time.monotonic(), run["env_steps"]))
             if pair is None:
@@ -241,6 +261,7 @@ def simulate(
             "median": float(np.median(w)),
             "n": len(waits),
         },
+        "empty_queue_reasons": {r: reasons.count(r) for r in sorted(set(reasons))},
         "steps_per_s_serving": serving_rate,
         "steps_per_s_headless": headless,
         "serve_exit_code": code,
@@ -257,10 +278,14 @@ def simulate(
 @click.option("--seconds", default=180.0, show_default=True)
 @click.option("--interval", default=2.0, show_default=True, help="Seconds per label.")
 @click.option("--set", "sets", multiple=True, help="Learner config overrides (default: a small schedule).")
-def main(out: Path, env: str, method: str, seconds: float, interval: float, sets: tuple[str, ...]) -> None:
+@click.option("--ask-early/--no-ask-early", default=True, show_default=True,
+              help="The learner posts its next session when the queue runs dry and fits in a thread "
+                   "(off: the old schedule).")
+def main(out: Path, env: str, method: str, seconds: float, interval: float, sets: tuple[str, ...],
+         ask_early: bool) -> None:
     """Simulate a human-mode session and compare the learner's speed with a headless run."""
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the finally blocks: stop the server
-    result = simulate(out, env, method, seconds, interval, sets or TINY_SETS)
+    result = simulate(out, env, method, seconds, interval, sets or TINY_SETS, ask_early)
     click.echo(json.dumps(result, indent=2))
 
 

@@ -48,6 +48,7 @@ from sqlalchemy import Engine, func, select
 from sqlmodel import Session
 
 from app.config import utcnow
+from app.runtime.withdrawals import withdrawn_pairs
 from app.store.engine import transact
 from app.store.models import Label, Pair, Run
 from app.store.payload import decode_payload, encode_payload
@@ -110,6 +111,7 @@ class SQLTeacher:
         self.cursor = 0  # every label id <= cursor has been looked at
         self.partial: dict[str, list[str]] = {}  # pair id -> choices seen so far (k > 1)
         self.given_up: set[str] = set()  # pairs whose render failed, reported as skips
+        self.withdrawn_labels: set[int] = set()  # excluded labels already reported by ``withdrawn``
 
     # ----- the learner's side -----
 
@@ -150,6 +152,7 @@ class SQLTeacher:
                     Label.source,
                     Label.choice,
                     Label.created_at,
+                    Label.excluded,
                     Pair.labels_wanted,
                     Pair.meta,
                 )
@@ -158,11 +161,13 @@ class SQLTeacher:
                 .order_by(Label.id)
             ).all()
         out = self._unrenderable()
-        for label_id, pair_id, source, choice, created_at, wanted, meta in rows:
+        for label_id, pair_id, source, choice, created_at, excluded, wanted, meta in rows:
             answered_by = (meta or {}).get("teacher", "human")
             if source == "human" and created_at >= settled_before:
                 break  # not final yet (it may be undone); look again from here next time
             self.cursor = label_id
+            if excluded or answered_by == "gold":
+                continue  # an excluded annotator's answer; gold pairs only measure annotators
             if (source == "oracle") != (answered_by == "oracle"):
                 continue  # audit labels on human pairs, or stray human labels on oracle pairs
             got = self.partial.setdefault(pair_id, [])
@@ -171,6 +176,10 @@ class SQLTeacher:
                 del self.partial[pair_id]
                 out.append((pair_id, mean_y(got)))
         return out
+
+    def withdrawn(self) -> list[str]:
+        """Pairs whose delivered answer included a since-excluded label, each once (``withdrawals``)."""
+        return withdrawn_pairs(self)
 
     def _unrenderable(self) -> list[tuple[str, float]]:
         """Human pairs whose clips could not be made: answered as skips (what k answers there are
@@ -225,6 +234,7 @@ class SQLTeacher:
             "cursor": self.cursor,
             "partial": {k: list(v) for k, v in self.partial.items()},
             "given_up": sorted(self.given_up),
+            "withdrawn_labels": sorted(self.withdrawn_labels),
             "rng": self.rng.bit_generator.state,
             "oracle_rng": orng.bit_generator.state if orng is not None else None,
             "oracle_margin": getattr(self.oracle, "margin", None),
@@ -235,6 +245,7 @@ class SQLTeacher:
         self.cursor = int(d.get("cursor", 0))
         self.partial = {k: list(v) for k, v in d.get("partial", {}).items()}
         self.given_up = set(d.get("given_up", []))
+        self.withdrawn_labels = {int(x) for x in d.get("withdrawn_labels", [])}
         if d.get("rng") is not None:
             self.rng.bit_generator.state = d["rng"]
         orng = getattr(self.oracle, "rng", None)
@@ -242,6 +253,13 @@ class SQLTeacher:
             orng.bit_generator.state = d["oracle_rng"]
         if self.oracle is not None and d.get("oracle_margin") is not None:
             self.oracle.margin = d["oracle_margin"]
+
+    def unanswered(self) -> int | None:
+        """Pairs of this run still waiting for people (``LoopConfig.ask_early``); None in oracle mode,
+        where every query is answered at submit."""
+        if (self.mode or self._run_teacher()) == "oracle":
+            return None
+        return self.outstanding()
 
     def outstanding(self) -> int:
         """Pairs of this run posted for people that do not have all their labels yet (for the page)."""
@@ -297,6 +315,9 @@ class SQLTeacher:
                         "teacher": "oracle" if oracle_pair else "human",
                         "left_start": int(pairs.left.starts[i]),
                         "right_start": int(pairs.right.starts[i]),
+                        # true returns of what people see: automatic gold pairs are picked on them
+                        "return_left": float(arr["left_true_rewards"].sum()),
+                        "return_right": float(arr["right_true_rewards"].sum()),
                     },
                     created_at=now + timedelta(microseconds=i),
                     render_status="imported" if oracle_pair else "pending",

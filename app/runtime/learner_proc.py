@@ -16,6 +16,7 @@ import json
 import signal
 import sys
 import threading
+import time
 import traceback
 from pathlib import Path
 
@@ -45,7 +46,8 @@ def run_config(run: Run):
     """The run's ``RunConfig``: ``config_json`` is ``{"preset": "cpu", "set": ["KEY=VALUE", ...], ...}``.
 
     Other keys of the object are overrides too (``{"unsup_steps": 500}``); env, method and a non-zero
-    budget come from the run's columns.
+    budget come from the run's columns; runs that ask people get ``ask_early`` and ``fit_in_background``
+    unless the config says.
     """
     from learner.config import apply_overrides, preset
 
@@ -54,6 +56,9 @@ def run_config(run: Run):
     sets = [f"env={run.env}", f"method={run.method}"]
     sets += [f"{k}={v}" for k, v in raw.items() if k not in APP_KEYS]
     sets += list(raw.get("set", []))
+    for key in ("ask_early", "fit_in_background"):  # people should not wait for a session point or a fit
+        if run.teacher != "oracle" and not any(x.startswith(f"{key}=") for x in sets):
+            sets.insert(2, f"{key}=true")
     if run.budget:
         sets.append(f"budget={run.budget}")
     return apply_overrides(cfg, sets)
@@ -110,6 +115,7 @@ class Heartbeat(threading.Thread):
         self.done = threading.Event()
 
     def run(self) -> None:
+        last: tuple[float, int] | None = None  # (monotonic time, env steps) at the previous beat
         while not self.done.wait(HEARTBEAT_S):
             try:
                 if not transact(self.engine, renew, self.run_id, self.holder, utcnow()):
@@ -123,7 +129,10 @@ class Heartbeat(threading.Thread):
                         self.stop.set()
                 lr = self.learner
                 if lr is not None:
-                    self.sink.progress(lr.step_count, lr.labels_used, lr.outstanding)
+                    now, steps = time.monotonic(), lr.step_count
+                    pace = (steps - last[1]) / (now - last[0]) if last and now > last[0] else None
+                    last = (now, steps)
+                    self.sink.progress(steps, lr.labels_used, lr.outstanding, (lr.next_ask_step, pace))
             except Exception:  # noqa: BLE001 - a busy database must not kill the heartbeat
                 traceback.print_exc()
 

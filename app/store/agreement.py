@@ -90,9 +90,12 @@ def agreement(rows: Iterable[tuple]) -> dict:
 
 
 def label_rows(s: Session, run_id: str | None = None) -> list[tuple]:
-    """``(pair_id, who, source, choice, swapped, response_ms)`` of every label (of one run, if given)."""
+    """``(pair_id, who, source, choice, swapped, response_ms)`` of every label on an ordinary pair (of one
+    run, if given)."""
     stmt = select(Label.pair_id, Annotator.name, Label.source, Label.choice, Label.swapped,
                   Label.response_ms).outerjoin(Annotator, Annotator.id == Label.annotator_id)  # fmt: skip
+    # Gold pairs measure people against a known answer (app.store.gold), not against each other.
+    stmt = stmt.join(Pair, Pair.id == Label.pair_id).where(Pair.gold_answer.is_(None))
     if run_id:
-        stmt = stmt.join(Pair, Pair.id == Label.pair_id).where(Pair.run_id == run_id)
+        stmt = stmt.where(Pair.run_id == run_id)
     return [(p, name or "oracle", src, ch, sw, ms) for p, name, src, ch, sw, ms in s.exec(stmt)]

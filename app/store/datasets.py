@@ -96,6 +96,10 @@ def export_records(s: Session, run_id: str | None = None, source: str | None = N
             rec["response_ms"] = label.response_ms
         if label.source == "human" and label.swapped is not None:
             rec["swapped"] = bool(label.swapped)  # left/right stay the learner's order either way
+        if label.excluded:
+            rec["excluded"] = True  # its annotator was excluded: kept, never given to a learner
+        if pair.gold_answer is not None:
+            rec["gold_answer"] = pair.gold_answer
         if pair.tags:
             rec["tags"] = list(pair.tags)
         if pair.meta:
@@ -238,9 +242,10 @@ def store_records(s: Session, records: list[Record]) -> ImportResult:
                 created_at=rec.created_at,
                 response_ms=rec.response_ms,
                 swapped=rec.swapped,
+                excluded=rec.excluded,
             )
         )
-        if rec.source == "human":
+        if rec.source == "human" and not rec.excluded:
             pair.labels_count += 1
             pair.labels_wanted = max(pair.labels_wanted, pair.labels_count)
             s.add(pair)

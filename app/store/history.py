@@ -8,6 +8,7 @@ from datetime import datetime
 from sqlalchemy import select
 from sqlmodel import Session
 
+from app.store.gold import gold_accuracy
 from app.store.models import Label, Pair
 from app.store.queries import SWAP_CHOICE
 
@@ -22,9 +23,11 @@ def recent_answers(s: Session, annotator_id: int, now: datetime, undo_s: int, li
 
 
 def today_summary(s: Session, annotator_id: int, now: datetime) -> dict:
-    """Labels I gave today (UTC) and my median time per label."""
+    """Labels I gave today (UTC), my median time per label, and my accuracy on gold pairs (all time)."""
     midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
     times = s.exec(select(Label.response_ms).where(Label.annotator_id == annotator_id,
                                                    Label.created_at >= midnight)).scalars().all()  # fmt: skip
     timed = [t for t in times if t is not None]
-    return {"labels_today": len(times), "median_response_ms": statistics.median(timed) if timed else None}
+    right, answered = gold_accuracy(s, annotator_id)
+    return {"labels_today": len(times), "median_response_ms": statistics.median(timed) if timed else None,
+            "gold_answered": answered, "gold_accuracy": right / answered if answered else None}

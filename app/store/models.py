@@ -45,6 +45,7 @@ class Run(SQLModel, table=True):
     status: str = "created"
     budget: int = 0
     labels_used: int = 0
+    labels_withdrawn: int = 0  # answers the learner dropped after delivery (their annotator was excluded)
     env_steps: int = 0
     audit_fraction: float = 0.1  # "mixed": share of pairs an oracle also labels, for audit
     config_json: str = "{}"
@@ -52,6 +53,13 @@ class Run(SQLModel, table=True):
     waiting_labels: int = 0  # queries the learner asked and still waits for ("waiting for N labels")
     instruction: str | None = None  # what "better" means, shown to annotators; None: the env's default
     watch_first: bool = True  # answers only once both clips have played through once
+    gold_first: int = 5  # a new annotator's first pairs of this run are gold; 0: no qualification
+    gold_pass: int = 4  # right answers among those needed before their labels count
+    gold_rate: float = 0.05  # share of gold pairs afterwards, to keep measuring accuracy
+    gold_margin: float = 0.5  # automatic gold: |R_left - R_right| / (|R_left| + |R_right|) at least this
+    gold_scan_at: datetime | None = None  # when its pairs were last looked through for automatic gold
+    next_ask_step: int | None = None  # the learner's next query session (its heartbeat), for "next pairs in N s"
+    steps_per_s: float | None = None  # the learner's recent pace, measured by its heartbeat
     created_at: datetime = Field(default_factory=utcnow)
     updated_at: datetime = Field(default_factory=utcnow)
 
@@ -67,6 +75,7 @@ class Annotator(SQLModel, table=True):
     role: str = "annotator"
     password_hash: str = ""  # empty: cannot log in (e.g. a name that only arrived by import)
     session_version: int = 0  # in every session cookie; bumped at logout, so older cookies stop working
+    excluded: bool = False  # set by a researcher: gets no pairs, and the labels given stop reaching learners
     created_at: datetime = Field(default_factory=utcnow)
 
 
@@ -114,6 +123,22 @@ class Pair(SQLModel, table=True):
     reserved_by: int | None = Field(default=None, foreign_key="annotators.id")
     reserved_until: datetime | None = None
     shown_at: datetime | None = None  # when the current reservation handed the pair out
+    # gold pairs (app.store.gold): a copy of a pair with a known answer, shown to every annotator
+    gold_answer: str | None = None  # "left" or "right", in the learner's order; None: not gold
+    gold_of: str | None = Field(default=None, index=True)  # the pair it copies
+
+
+class GoldServe(SQLModel, table=True):
+    """A gold pair handed to one annotator: gold pairs go to everyone, so they have no single holder."""
+
+    __tablename__ = "gold_serves"
+    __table_args__ = (UniqueConstraint("pair_id", "annotator_id", name="uq_gold_serves_pair_annotator"),)
+
+    id: int | None = Field(default=None, primary_key=True)
+    pair_id: str = Field(foreign_key="pairs.id", index=True)
+    annotator_id: int = Field(foreign_key="annotators.id", index=True)
+    shown_at: datetime
+    until: datetime
 
 
 class Label(SQLModel, table=True):
@@ -142,6 +167,7 @@ class Label(SQLModel, table=True):
     created_at: datetime = Field(default_factory=utcnow, index=True)
     response_ms: int | None = None
     swapped: bool | None = None  # human labels: the learner's right clip was shown on the left (choice is mapped back)
+    excluded: bool = False  # its annotator was excluded: kept, flagged in the export, never given to a learner
 
 
 class Metric(SQLModel, table=True):

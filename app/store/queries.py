@@ -13,11 +13,12 @@ import hmac
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import and_, exists, func, or_, select, update
+from sqlalchemy import and_, exists, func, or_, select, true, update
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session
 
-from app.store.models import CHOICES, Label, Pair
+from app.store.gold import gold_copy_answered, serve_of
+from app.store.models import CHOICES, Annotator, Label, Pair
 
 CANDIDATES = 8
 
@@ -40,12 +41,19 @@ def _not_labeled_by(annotator_id: int):
 
 
 def claim_next(
-    session: Session, annotator_id: int, now: datetime, lease_s: int, exclude: tuple[str, ...] = ()
+    session: Session,
+    annotator_id: int,
+    now: datetime,
+    lease_s: int,
+    exclude: tuple[str, ...] = (),
+    runs: tuple[str, ...] | None = None,
 ) -> Pair | None:
-    """Reserve a ready pair for ``annotator_id`` for ``lease_s`` seconds; my live reservation first."""
+    """Reserve a ready pair for ``annotator_id`` for ``lease_s`` seconds; my live reservation first.
+    ``runs``: only pairs of these runs (``app.store.assign`` passes the runs I am qualified for)."""
+    in_runs = Pair.run_id.in_(runs) if runs is not None else true()
     mine = session.exec(
         select(Pair)
-        .where(Pair.reserved_by == annotator_id, Pair.reserved_until >= now, Pair.id.not_in(exclude))
+        .where(Pair.reserved_by == annotator_id, Pair.reserved_until >= now, Pair.id.not_in(exclude), in_runs)
         .order_by(Pair.shown_at, Pair.id)
         .limit(1)
     ).first()
@@ -62,7 +70,9 @@ def claim_next(
                 Pair.labels_count < Pair.labels_wanted,
                 _free(now),
                 _not_labeled_by(annotator_id),
+                ~gold_copy_answered(annotator_id),  # seen already, as a gold pair
                 Pair.id.not_in(tuple(exclude) + tuple(tried)),
+                in_runs,
             )
             .order_by(Pair.created_at, Pair.id)
             .limit(1)
@@ -113,10 +123,15 @@ def submit_label(
     pair = session.get(Pair, pair_id)
     if pair is None:
         raise QueueError(404, "unknown pair")
+    me = session.get(Annotator, annotator_id)
+    if me is not None and me.excluded:
+        raise QueueError(403, "your account is paused by the researcher")
     if _label_of(session, pair_id, annotator_id) is not None:
         raise QueueError(409, "you already labeled this pair")
     if pair.render_status != "ready":
         raise QueueError(409, "pair is not ready to be labeled")
+    if pair.gold_answer is not None:
+        return _submit_gold(session, pair, annotator_id, choice, now, client_ms, swapped)
     response_ms = _response_ms(
         pair, annotator_id, now, client_ms
     )  # before the UPDATE clears shown_at's owner
@@ -151,12 +166,39 @@ def submit_label(
     return label
 
 
+def _submit_gold(
+    session: Session, pair: Pair, annotator_id: int, choice: str, now: datetime, client_ms: int | None,
+    swapped: bool,
+) -> Label:
+    """An answer on a gold pair: allowed to whoever it was handed to (its ``GoldServe``); counts nowhere
+    but in that person's gold accuracy."""
+    serve = serve_of(session, pair.id, annotator_id)
+    if serve is None:
+        raise QueueError(409, "this pair is not reserved for you: ask for the next pair")
+    label = Label(
+        pair_id=pair.id, annotator_id=annotator_id, source="human",
+        choice=SWAP_CHOICE[choice] if swapped else choice, created_at=now,
+        response_ms=_clamp_ms(max(0, int((now - serve.shown_at).total_seconds() * 1000)), client_ms),
+        swapped=swapped,
+    )  # fmt: skip
+    session.add(label)
+    try:
+        session.flush()
+    except IntegrityError as exc:
+        raise QueueError(409, "you already labeled this pair") from exc
+    return label
+
+
 def _response_ms(pair: Pair, annotator_id: int, now: datetime, client_ms: int | None) -> int | None:
     """Time from showing to answering: the server's measure from the reservation; the page's own (from
     when the clips played) only when it is within the server's."""
     server_ms = None
     if pair.reserved_by == annotator_id and pair.shown_at is not None:
         server_ms = max(0, int((now - pair.shown_at).total_seconds() * 1000))
+    return _clamp_ms(server_ms, client_ms)
+
+
+def _clamp_ms(server_ms: int | None, client_ms: int | None) -> int | None:
     if client_ms is None or client_ms < 0:
         return server_ms
     return client_ms if server_ms is None else min(client_ms, server_ms)
@@ -178,6 +220,11 @@ def undo_label(
     if (now - label.created_at).total_seconds() > window_s:
         raise QueueError(409, "too late to undo this answer")
     session.delete(label)
+    serve = serve_of(session, pair_id, annotator_id)
+    if serve is not None:  # a gold pair: handed to me again, nothing else to give back
+        serve.shown_at, serve.until = now, now + timedelta(seconds=lease_s)
+        session.add(serve)
+        return
     session.exec(
         update(Pair)
         .where(Pair.id == pair_id, Pair.labels_count > 0)
@@ -237,6 +284,7 @@ def progress(session: Session, annotator_id: int, now: datetime) -> Progress:
             Pair.labels_count < Pair.labels_wanted,
             or_(_free(now), Pair.reserved_by == annotator_id),
             _not_labeled_by(annotator_id),
+            ~gold_copy_answered(annotator_id),
         )
     ).scalar_one()
     return Progress(done_today=today, done_total=total, queue_left=left)

@@ -42,6 +42,8 @@ def run_public(run: Run) -> dict:
         "error": run.error,
         "instruction": instruction_of(run, run.env),
         "watch_first": run.watch_first is not False,
+        "labels_withdrawn": run.labels_withdrawn or 0,
+        **{key: getattr(run, key) for key in GOLD_SETTINGS},
         "updated_at": iso_z(run.updated_at),
     }
 
@@ -94,17 +96,36 @@ def _check_instruction(text: object) -> None:
         raise QueueError(400, f"instruction must be text of at most {MAX_CHARS} characters")
 
 
+#: Gold-pair settings of a run (app.store.gold) and their ranges: (type, low, high).
+GOLD_SETTINGS = {"gold_first": (int, 0, 50), "gold_pass": (int, 0, 50), "gold_rate": (float, 0.0, 0.5),
+                 "gold_margin": (float, 0.0, 1.0)}  # fmt: skip
+
+
+def _check_gold(gold: dict) -> None:
+    for key, value in gold.items():
+        kind, low, high = GOLD_SETTINGS[key]
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not number or (kind is int and not float(value).is_integer()) or not low <= value <= high:
+            raise QueueError(400, f"{key} must be a{'n integer' if kind is int else ' number'} in [{low}, {high}]")
+
+
 def set_labeling(s: Session, run_id: str, now: datetime, instruction: object = _UNSET,
-                 watch_first: object = _UNSET) -> Run:  # fmt: skip
-    """Change how a run is labeled: its instruction (empty or None: the env's default) and whether
-    answers wait until both clips have played once; a field not given stays. 404 unknown run."""
+                 watch_first: object = _UNSET, **gold: object) -> Run:  # fmt: skip
+    """Change how a run is labeled: its instruction (empty or None: the env's default), whether
+    answers wait until both clips have played once, its gold-pair settings (``GOLD_SETTINGS``); a field
+    not given stays. 404 unknown run, 400 out of range."""
     if instruction is not _UNSET:
         _check_instruction(instruction)
     if watch_first is not _UNSET and not isinstance(watch_first, bool):
         raise QueueError(400, "watch_first must be true or false")
+    _check_gold(gold)
     run = s.get(Run, run_id)
     if run is None:
         raise QueueError(404, "unknown run")
+    for key, value in gold.items():
+        setattr(run, key, GOLD_SETTINGS[key][0](value))
+    if run.gold_pass > run.gold_first:
+        raise QueueError(400, "gold_pass cannot exceed gold_first")
     if instruction is not _UNSET:
         run.instruction = (instruction or "").strip() or None  # type: ignore[union-attr]
     if watch_first is not _UNSET:

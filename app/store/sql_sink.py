@@ -8,6 +8,8 @@ Records (``learner.metrics.MetricsSink``) and what each writes, in one short tra
   ``PseudoLabelRound`` (candidates, distinct pairs kept at τ, their accuracy against the true reward,
   the histogram); the run's counters.
 - ``waiting``  -> ``Run.waiting_labels`` = ``outstanding`` (the research page's "waiting for N labels").
+- ``withdrawn`` -> ``Run.labels_used`` and ``Run.labels_withdrawn`` (answers of an excluded annotator the
+  learner had already been given and has now dropped, RELIABILITY 30).
 
 Any record carrying ``outstanding`` updates ``waiting_labels``. Values are plain numbers: NaN becomes
 NULL. The sink never raises on a busy database for long: ``db.transact`` retries "database is locked".
@@ -56,8 +58,15 @@ class SQLSink:
         """Store one record (see the module docstring)."""
         transact(self.engine, self._write, dict(record), self.clock())
 
-    def progress(self, env_steps: int, labels_used: int, waiting: int | None = None) -> None:
-        """Update the run's counters only (the learner process's heartbeat calls this)."""
+    def progress(
+        self,
+        env_steps: int,
+        labels_used: int,
+        waiting: int | None = None,
+        schedule: tuple[int | None, float | None] | None = None,
+    ) -> None:
+        """Update the run's counters only (the learner process's heartbeat calls this); ``schedule`` is
+        (the step of the next query session, env steps per second) for the labeling page's estimate."""
         values: dict = {
             "env_steps": int(env_steps),
             "labels_used": int(labels_used),
@@ -65,6 +74,9 @@ class SQLSink:
         }
         if waiting is not None:
             values["waiting_labels"] = int(waiting)
+        if schedule is not None:
+            values["next_ask_step"] = None if schedule[0] is None else int(schedule[0])
+            values["steps_per_s"] = _num(schedule[1])
         transact(self.engine, lambda s: s.exec(update(Run).where(Run.id == self.run_id).values(**values)))
 
     def _write(self, s: Session, rec: dict, now: datetime) -> None:
@@ -106,6 +118,9 @@ class SQLSink:
                     created_at=now,
                 )
             )
+        if event == "withdrawn":
+            run_values.update(labels_used=int(rec.get("labels_used", 0) or 0),
+                              labels_withdrawn=int(rec.get("labels_withdrawn", 0) or 0))
         if "outstanding" in rec:
             run_values["waiting_labels"] = int(rec["outstanding"] or 0)
         if event == "waiting":

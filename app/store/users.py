@@ -1,4 +1,4 @@
-"""Accounts: creating one with a random password (only its hash stored) and checking a login."""
+"""Accounts: creating one with a random password (only its hash stored), checking a login, excluding one."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from sqlalchemy import select, update
 from sqlmodel import Session
 from werkzeug.security import check_password_hash, generate_password_hash
 
-from app.store.models import ROLES, Annotator
+from app.store.models import ROLES, Annotator, Label, Pair
 
 NAME_RE = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
 
@@ -43,7 +43,56 @@ def check_login(s: Session, name: str, password: str) -> Annotator | None:
     return user if ok and user is not None and user.password_hash else None
 
 
+MIN_PASSWORD = 10
+
+
+def set_password(s: Session, annotator_id: int, password: str) -> int:
+    """Store a new password (its hash) and end every session of the account; returns the new session
+    version, for the session that made the change."""
+    if len(password) < MIN_PASSWORD or len(password) > 256:
+        raise ValueError(f"a password has {MIN_PASSWORD} to 256 characters")
+    user = s.get(Annotator, annotator_id)
+    if user is None:
+        raise LookupError("no such account")
+    user.password_hash = generate_password_hash(password)
+    user.session_version += 1
+    s.add(user)
+    s.flush()
+    return user.session_version
+
+
 def end_sessions(s: Session, annotator_id: int) -> None:
     """Invalidate every session cookie of this account (logout, password change)."""
     s.exec(update(Annotator).where(Annotator.id == annotator_id)
            .values(session_version=Annotator.session_version + 1))  # fmt: skip
+
+
+def set_excluded(s: Session, name: str, excluded: bool) -> dict:
+    """Exclude an annotator (or let them label again). Excluding flags every answer they gave on ordinary
+    pairs (kept in SQL, ``excluded`` in the export), gives those pairs back to the queue so someone else
+    answers them, and stops handing them pairs; learners are told of answers already delivered
+    (``SQLTeacher.withdrawn``, RELIABILITY 30). Including again only reopens the queue to them: the
+    answers flagged before stay excluded, so nothing is counted twice."""
+    user = s.exec(select(Annotator).where(Annotator.name == name)).scalar_one_or_none()
+    if user is None:
+        raise LookupError(f"no user {name!r}")
+    user.excluded = excluded
+    s.add(user)
+    flagged = reopened = 0
+    if excluded:
+        labels = s.exec(
+            select(Label)
+            .join(Pair, Pair.id == Label.pair_id)
+            .where(Label.annotator_id == user.id, Label.excluded.is_(False), Pair.gold_answer.is_(None))
+        ).scalars().all()  # fmt: skip
+        for label in labels:
+            label.excluded = True
+            s.add(label)
+            reopened += s.exec(
+                update(Pair).where(Pair.id == label.pair_id, Pair.labels_count > 0)
+                .values(labels_count=Pair.labels_count - 1)
+            ).rowcount  # fmt: skip
+        flagged = len(labels)
+        s.exec(update(Pair).where(Pair.reserved_by == user.id).values(reserved_by=None, reserved_until=None))
+    s.flush()
+    return {"name": name, "excluded": excluded, "labels_flagged": flagged, "pairs_reopened": reopened}

@@ -54,6 +54,7 @@ class Record:
     created_at: datetime
     response_ms: int | None = None
     swapped: bool | None = None
+    excluded: bool = False
     tags: list[str] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
 
@@ -140,6 +141,9 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
     swapped = obj.get("swapped")
     if swapped is not None and not isinstance(swapped, bool):
         raise LineError("swapped must be true or false")
+    excluded = obj.get("excluded", False)
+    if not isinstance(excluded, bool):
+        raise LineError("excluded must be true or false")
     tags = obj.get("tags", [])
     if not isinstance(tags, list) or not all(isinstance(t, str) for t in tags):
         raise LineError("tags must be a list of strings")
@@ -159,6 +163,7 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
         created_at=_timestamp(obj.get("created_at")),
         response_ms=rms,
         swapped=swapped,
+        excluded=excluded,
         tags=tags,
         meta=meta,
     )

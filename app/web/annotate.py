@@ -5,7 +5,7 @@ from __future__ import annotations
 from flask import Blueprint, abort, current_app, jsonify, render_template, request, url_for
 
 from app.config import Settings, iso_z
-from app.store import db, history, queries
+from app.store import assign, db, gold, history, queries, queue_status
 from app.store.instructions import instruction_of
 from app.store.models import Pair, Run
 from app.web.auth import current_user
@@ -49,8 +49,16 @@ def pair_public(pair: Pair, fps: int, swapped: bool = False) -> dict:
         "right_url": right[0], "right_webm_url": right[1],
         "segment_length": pair.segment_length,
         "fps": pair.fps or fps,
-        "reserved_until": iso_z(pair.reserved_until) if pair.reserved_until else None,
+        "reserved_until": iso_z(until) if (until := _reserved_until(pair)) else None,
     }
+
+
+def _reserved_until(pair: Pair):
+    """Until when the pair is mine: its reservation, or for a gold pair my serve of it."""
+    if pair.gold_answer is None:
+        return pair.reserved_until
+    serve = gold.serve_of(db.session(), pair.id, _me())
+    return serve.until if serve is not None else None
 
 
 @bp.get("/")
@@ -65,13 +73,22 @@ def next_pair():
     """Reserve and describe the next pair for me (200), or 204 when the queue is empty."""
     s = _settings()
     exclude = tuple(x for x in request.args.get("exclude", "").split(",") if x)[:8]
-    pair = db.write(queries.claim_next, _me(), s.clock(), s.lease_seconds, exclude)
+    pair = db.write(assign.next_pair, _me(), s.clock(), s.lease_seconds, exclude, s.secret_key)
     if pair is None:
         return "", 204
     run = db.session().get(Run, pair.run_id)
     return jsonify({**pair_public(pair, s.clip_fps, _swapped(pair.id)), "env": pair.env,
                     "instruction": instruction_of(run, pair.env),
                     "watch_first": run is None or run.watch_first is not False})  # fmt: skip
+
+
+@bp.get("/api/queue/why")
+def why_empty():
+    """Why the queue is empty for me and when to ask again (``reason``, ``message``, ``retry_after_s``)."""
+    why = queue_status.why_empty(db.session(), _me(), _settings().clock())
+    resp = jsonify({"reason": why.reason, "message": why.message, "retry_after_s": why.retry_after_s})
+    resp.headers["Retry-After"] = str(why.retry_after_s)
+    return resp
 
 
 @bp.post("/api/pairs/<pair_id>/label")

@@ -4,7 +4,8 @@ Every route needs a login except ``ALLOW_ANONYMOUS`` (401 for the API when nobod
 any CSRF check, so an expired session reads as one); every state-changing request needs the session's
 CSRF token as the ``csrf_token`` form field or the ``X-CSRFToken`` header; bad logins are rate-limited
 per (address, name) and per name in the database (``app.store.login_limit``). A session cookie carries
-the account's ``session_version``: logout bumps it, which ends every session of the account.
+the account's ``session_version``: logout and a password change bump it, which ends every session of
+the account (RELIABILITY 24); a password change then logs this browser in again.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from sqlmodel import Session
 from app.config import Settings
 from app.store import db, login_limit
 from app.store.models import Annotator, Pair
-from app.store.users import check_login, end_sessions
+from app.store.users import check_login, end_sessions, set_password
 
 bp = Blueprint("auth", __name__)
 
@@ -154,3 +155,26 @@ def _logout(s: Session, annotator_id: int) -> None:
 
 def _release_all(s: Session, annotator_id: int) -> None:
     s.exec(update(Pair).where(Pair.reserved_by == annotator_id).values(reserved_by=None, reserved_until=None))
+
+
+@bp.route("/account/password", methods=["GET", "POST"])
+def change_password():
+    """Change my password (the current one first): every other session of the account ends."""
+    user = current_user()
+    assert user is not None and user.id is not None  # the login guard ran first
+    if request.method == "GET":
+        return render_template("auth/password.html", error=None, done=False)
+    current, new = request.form.get("current", ""), request.form.get("new", "")
+    if check_login(db.session(), user.name, current) is None:
+        return render_template("auth/password.html", error="The current password is wrong.", done=False), 400
+    if new != request.form.get("confirm", ""):
+        return render_template("auth/password.html", error="The two new passwords differ.", done=False), 400
+    try:
+        version = db.write(set_password, user.id, new)
+    except ValueError as exc:
+        return render_template("auth/password.html", error=str(exc), done=False), 400
+    session.clear()  # a fresh session on the new version: this browser stays logged in, no other does
+    session.permanent = True
+    session["uid"], session["sv"] = user.id, version
+    csrf_token()
+    return render_template("auth/password.html", error=None, done=True)

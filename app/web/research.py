@@ -15,9 +15,9 @@ from flask import (
 from sqlmodel import Session
 
 from app.config import Settings
-from app.store import agreement, db, runs, users
+from app.store import agreement, db, gold, runs, users
 from app.store.datasets import ImportFailed, export_lines, import_jsonl
-from app.store.models import LABEL_SOURCES
+from app.store.models import LABEL_SOURCES, Pair, Run
 from app.store.queries import QueueError
 from app.web import auth
 from app.web.inputs import float_in, int_arg, int_in, json_body
@@ -106,9 +106,10 @@ def run_teacher(run_id: str):
 
 @bp.put("/api/runs/<run_id>/labeling")
 def run_labeling(run_id: str):
-    """How this run is labeled: ``{"instruction": "…" (empty: the env's default), "watch_first": bool}``."""
+    """How this run is labeled: ``{"instruction": "…" (empty: the env's default), "watch_first": bool,
+    "gold_first", "gold_pass", "gold_rate", "gold_margin"}`` (any subset)."""
     body = json_body()
-    given = {k: body[k] for k in ("instruction", "watch_first") if k in body}
+    given = {k: body[k] for k in ("instruction", "watch_first", *runs.GOLD_SETTINGS) if k in body}
     try:
         run = db.write(runs.set_labeling, run_id, _settings().clock(), **given)
     except QueueError as exc:
@@ -131,8 +132,51 @@ def run_pseudo(run_id: str):
 
 @bp.get("/api/agreement")
 def run_agreement():
-    """Inter-annotator agreement and agreement with the oracle (``?run=<id>`` optional)."""
-    return jsonify(agreement.agreement(agreement.label_rows(db.session(), request.args.get("run"))))
+    """Inter-annotator agreement and agreement with the oracle (``?run=<id>`` optional), and per annotator
+    their gold accuracy, qualification on that run and whether they are excluded."""
+    sess = db.session()
+    run_id = request.args.get("run")
+    run = sess.get(Run, run_id) if run_id else None
+    summary = agreement.agreement(agreement.label_rows(sess, run_id))
+    golds = gold.annotator_gold(sess, run)
+    rows = {r["annotator"]: r for r in summary["annotators"]}
+    for name, g in golds.items():
+        row = rows.setdefault(name, {"annotator": name, "labels": 0, "peer_agreement": None,
+                                     "oracle_agreement": None, "oracle_checked": 0, "skip_rate": None,
+                                     "left_rate": None, "median_response_ms": None})  # fmt: skip
+        row.update({k: v for k, v in g.items() if k != "id"})
+    summary["annotators"] = [rows[n] for n in sorted(rows)]
+    return jsonify(summary)
+
+
+@bp.post("/api/annotators/<name>/<action>")
+def exclude_annotator(name: str, action: str):
+    """``exclude`` an annotator (their labels stop reaching learners, RELIABILITY 30) or ``include`` them."""
+    if action not in ("exclude", "include"):
+        abort(404)
+    try:
+        result = db.write(users.set_excluded, name, action == "exclude")
+    except LookupError as exc:
+        abort(404, str(exc))
+    return jsonify(result)
+
+
+@bp.post("/api/runs/<run_id>/gold")
+def mark_gold(run_id: str):
+    """Mark a pair of the run as gold: ``{"pair_id", "answer": "left"|"right"}`` in the learner's order."""
+    body = json_body()
+    pair_id, answer = body.get("pair_id"), body.get("answer")
+    if not isinstance(pair_id, str) or not isinstance(answer, str):
+        abort(400, "pair_id and answer must be strings")
+    pair = db.session().get(Pair, pair_id)
+    if pair is None or pair.run_id != run_id:
+        abort(404, "no such pair in this run")
+    try:
+        made = db.write(lambda s: gold.make_gold(s, s.get(Pair, pair_id), answer, _settings().clock(),
+                                                 "researcher").id)  # fmt: skip
+    except ValueError as exc:
+        abort(400, str(exc))
+    return jsonify({"gold_pair_id": made, "pair_id": pair_id, "answer": answer}), 201
 
 
 @bp.post("/api/users")

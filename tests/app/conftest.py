@@ -156,7 +156,9 @@ def add_pairs(app, clock, clip_files):
         shutil.copy(p, media / p.name)
     counter = {"n": 0}
 
-    def add(n: int, k: int = 1, run_id: str = "run1", ready: bool = True, seed: int = 0) -> list[str]:
+    def add(n: int, k: int = 1, run_id: str = "run1", ready: bool = True, seed: int = 0,
+            gold_first: int = 0) -> list[str]:  # fmt: skip
+        """Pairs of ``run_id`` (made with ``gold_first`` qualification pairs; 0: none, as most tests want)."""
         rng = np.random.default_rng(seed + counter["n"])
         ids = []
         with Session(engine_of(app)) as s:
@@ -169,6 +171,8 @@ def add_pairs(app, clock, clip_files):
                         teacher="human",
                         status="running",
                         budget=100,
+                        gold_first=gold_first,
+                        gold_pass=min(4, gold_first),
                     )
                 )
                 s.flush()

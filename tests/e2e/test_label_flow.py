@@ -57,10 +57,15 @@ def walker_segments(n: int, length: int = 50) -> list[dict[str, np.ndarray]]:
 
 
 @pytest.fixture
-def server(tmp_path):
+def server(tmp_path, request):
+    """A waitress server with 4 rendered walker pairs; ``request.param`` (indirect): how many of them
+    are copied as researcher-marked gold pairs, which then qualify a new annotator (default 0: none)."""
     from waitress import create_server
 
     from app.render.worker import run_worker
+    from app.store.gold import make_gold
+
+    n_gold = getattr(request, "param", 0)
 
     settings = Settings(instance_path=tmp_path / "instance", secret_key="e2e")
     app = create_app(settings)
@@ -70,7 +75,8 @@ def server(tmp_path):
     segs = walker_segments(8)
     now = datetime.now(timezone.utc)
     with Session(engine) as s:
-        s.add(Run(id="e2e", env="walker_walk", method="pebble", status="running", budget=10))
+        s.add(Run(id="e2e", env="walker_walk", method="pebble", status="running", budget=10,
+                  gold_first=n_gold, gold_pass=min(1, n_gold), gold_rate=0.0))  # fmt: skip
         s.flush()
         for i in range(4):
             arrays = {f"{side}_{k}": v for side, seg in (("left", segs[2 * i]), ("right", segs[2 * i + 1]))
@@ -82,6 +88,10 @@ def server(tmp_path):
     # The real pipeline: the render worker replays the states and writes the clips the page plays.
     assert run_worker(str(engine.url), media, max_pairs=4) == 4
     assert len(list(media.glob("*.mp4"))) == 8
+    with Session(engine) as s:
+        for i in range(n_gold):
+            make_gold(s, s.get(Pair, f"e2e-{i}"), "left", now, "researcher")
+        s.commit()
     srv = create_server(app, host="127.0.0.1", port=0, threads=4)
     thread = threading.Thread(target=srv.run, daemon=True)
     thread.start()
@@ -263,4 +273,70 @@ def test_keys_wait_for_watching_and_focused_controls_keep_their_keys(server, tmp
     pressed = [(r[0], SWAP_CHOICE[r[1]] if r[2] else r[1]) for r in rows]
     assert pressed == [(first, "equal"), (second, "right")]
     assert all(r[3] is not None and r[3] >= 0 for r in rows)
+    print("screenshots in", tmp_path)
+
+
+@pytest.mark.parametrize("server", [2], indirect=True)
+def test_gold_pairs_come_first_and_an_empty_queue_says_why(server, tmp_path):
+    """A new annotator's first pairs are the run's gold pairs (their ids give nothing away); then the
+    ordinary pairs they have not seen as gold; then the empty queue explains itself; "done for now"
+    reports how the check pairs went."""
+    from playwright.sync_api import sync_playwright
+
+    from app.store.queries import shown_swapped
+
+    con = sqlite3.connect(server["db"])
+    gold = dict(con.execute("SELECT id, gold_of FROM pairs WHERE gold_answer IS NOT NULL").fetchall())
+    ann_id = con.execute("SELECT id FROM annotators WHERE name = 'ann'").fetchone()[0]
+    con.close()
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(server["url"] + "/login")
+        page.fill("input[name=username]", "ann")
+        page.fill("input[name=password]", server["password"])
+        page.click("button[type=submit]")
+        page.wait_for_selector("#intro:not([hidden])")
+        page.keyboard.press("Enter")
+        seen = []
+        for _ in range(4):  # two gold pairs, then the two ordinary pairs I did not see as gold
+            page.wait_for_function("() => document.querySelectorAll('#clips video').length === 2")
+            pid = page.get_attribute("#labeler", "data-pair-id")
+            seen.append(pid)
+            page.wait_for_function(UNLOCKED, timeout=15_000)
+            # The learner's left clip (every gold answer here is "left"), wherever it is shown to me.
+            key = "ArrowRight" if shown_swapped("e2e", ann_id, pid) else "ArrowLeft"
+            with page.expect_response(lambda r, pid=pid: r.url.endswith(f"/api/pairs/{pid}/label")) as resp:
+                page.keyboard.press(key)
+            assert resp.value.status == 201
+            page.wait_for_function(f"() => document.getElementById('labeler').dataset.pairId !== '{pid}'"
+                                   " || !document.getElementById('empty').hidden")
+        page.wait_for_selector("#empty:not([hidden])", timeout=15_000)
+        page.wait_for_function("() => document.getElementById('labeler').dataset.emptyReason")
+        why = page.inner_text("#empty-why")
+        page.wait_for_function("() => document.getElementById('progress').textContent.startsWith('Today: 4')")
+        progress = page.inner_text("#progress")
+        reason = page.get_attribute("#labeler", "data-empty-reason")
+        page.screenshot(path=str(tmp_path / "empty_why_1280.png"))
+        page.set_viewport_size({"width": 375, "height": 740})
+        page.screenshot(path=str(tmp_path / "empty_why_375.png"))
+        page.set_viewport_size({"width": 1280, "height": 800})
+        page.click("#done")
+        page.wait_for_selector("#summary:not([hidden])")
+        summary = page.inner_text("#summary-text")
+        page.screenshot(path=str(tmp_path / "done_gold_1280.png"), full_page=True)
+        browser.close()
+    assert not errors, errors
+    assert set(seen[:2]) == set(gold) and set(seen[2:]) == {"e2e-2", "e2e-3"}  # never e2e-0/1 again
+    assert not any(x.startswith("gold") for x in seen)
+    # No learner reports for this run yet: the page says so instead of polling silently.
+    assert reason == "starting" and why == "The learner is starting; new pairs come shortly.", (reason, why)
+    assert "Check pairs (known answer): 100 % of 2 as expected." in summary, summary
+    assert progress == "Today: 4 labeled · 0 pairs left in the queue"  # not the originals of my gold pairs
+    con = sqlite3.connect(server["db"])
+    counted = con.execute("SELECT COUNT(*) FROM pairs WHERE labels_count = 1").fetchone()[0]
+    con.close()
+    assert counted == 2  # the ordinary pairs; gold answers count nowhere but in my gold accuracy
     print("screenshots in", tmp_path)

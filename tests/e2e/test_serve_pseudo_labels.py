@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from app.bench.serve import Client, ServeProcess, add_annotator, wait_for
+from app.bench.serve import Client, ServeProcess, add_annotator, no_gold, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -24,6 +24,7 @@ def test_strapper_under_a_person_reports_pseudo_labels_per_session(tmp_path):
     srv = ServeProcess(tmp_path / "instance", args).start()
     try:
         researcher = Client(srv.url).login("researcher", srv.password)
+        no_gold(researcher)  # this scripted annotator answers blindly: it would not pass qualification
         ann = Client(srv.url).login("ann", add_annotator(researcher, "ann"))
         (run,) = researcher.runs()
         assert run["method"] == "strapper" and run["teacher"] == "human"

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from app.bench.serve import Client, ServeProcess, add_annotator, wait_for
+from app.bench.serve import Client, ServeProcess, add_annotator, no_gold, wait_for
 from app.store.payload import decode_payload
 
 pytestmark = pytest.mark.slow
@@ -34,6 +34,10 @@ SETS = [
     "threads=1",
     "poll_every=10",
     "steps=1000000",
+    # Exact label counts at each stage need the fixed schedule; asking early and fitting in a thread
+    # (the human-run defaults) are covered by test_serve_pseudo_labels and the serve benchmark.
+    "ask_early=false",
+    "fit_in_background=false",
 ]
 
 
@@ -76,6 +80,7 @@ def test_serve_label_kill_resume(tmp_path):
     try:
         assert srv.password, srv.lines
         researcher = Client(srv.url).login("researcher", srv.password)
+        no_gold(researcher)  # this scripted annotator answers blindly: it would not pass qualification
         ann = Client(srv.url).login("ann", add_annotator(researcher, "ann"))
         (run,) = researcher.runs()
         run_id = run["run_id"]

@@ -67,6 +67,7 @@ def test_checkpoint_resume_keeps_counters_labels_and_buffer(tmp_path):
     assert (b.step_count, b.labels_used, b.labels_asked, b.sessions, b.fits) == \
         (a.step_count, a.labels_used, a.labels_asked, a.sessions, a.fits)
     np.testing.assert_array_equal(b.labels, a.labels)
+    assert b.labeled_ids == a.labeled_ids and len(b.labeled_ids) == len(b.labels) > 0
     np.testing.assert_array_equal(b.labeled.left.obs, a.labeled.left.obs)
     np.testing.assert_array_equal(b.buffer.rewards[:520], a.buffer.rewards[:520])
     for k, v in a.agent.actor.state_dict().items():
@@ -142,3 +143,97 @@ def test_kill_9_during_saves_leaves_a_loadable_checkpoint(tmp_path):
     assert state["step_count"] >= 250 and arrays["labels"].shape == (state["labels_used"],)
     resumed = Learner.resume(tiny("steps=400"), tmp_path)
     assert resumed.step_count == state["step_count"] and resumed.labels_used == state["labels_used"]
+
+
+class PersonTeacher(LateTeacher):
+    """A LateTeacher that, like the app's queue, says how many queries nobody has answered yet."""
+
+    def unanswered(self):
+        return len(self.waiting)
+
+
+
+def test_ask_early_posts_the_next_session_when_the_queue_runs_dry():
+    runs = {}
+    for early in (False, True):
+        sink = ListSink()
+        learner = Learner(tiny("poll_every=10", "steps=520", f"ask_early={early}"),
+                          teacher=PersonTeacher(delay=5), sink=sink)
+        steps_seen = []
+        while learner.step_count < 520:
+            steps_seen.append((learner.step_count, learner.next_ask_step))
+            learner.step()
+        runs[early] = (sink, learner, dict(steps_seen))
+    (_, late, late_next), (_, early, early_next) = runs[False], runs[True]
+    fits = {k: [r["env_step"] for r in s.records if r["event"] == "feedback"] for k, (s, _, _) in runs.items()}
+    # Old schedule: sessions at 200 and 350 (feedback_every 150), each answered 5 polls later.
+    assert fits[False] == [240, 390]
+    # Early: the 10 answers arrive at 240; at the next poll (250) nobody holds a query -> session 2 at
+    # 250, answered 5 polls later (its first poll is at 250 itself) at 290; session 3 (the last 5 of 25)
+    # at 300, answered at 340.
+    assert fits[True] == [240, 290, 340]
+    assert early.labels_used == 25 and late.labels_used == 20
+    # What the page is told: the next session point under each schedule.
+    assert late_next[100] == 200 and late_next[241] == 350 and early_next[241] == 250
+    assert early_next[400] is None  # budget spent
+
+
+def test_ask_early_is_never_used_with_a_teacher_that_answers_itself():
+    sink = ListSink()
+    learner = Learner(tiny("ask_early=true"), sink=sink)  # the scripted oracle, answered at submit
+    learner.run()
+    assert [r["env_step"] for r in sink.records if r["event"] == "feedback"] == [200, 350, 500]
+
+
+class WithdrawingTeacher(LateTeacher):
+    """A LateTeacher that takes back two delivered answers once, then answers them again later."""
+
+    def __init__(self, delay):
+        super().__init__(delay)
+        self.take_back: list[str] = []
+
+    def withdrawn(self):
+        out, self.take_back = self.take_back, []
+        for qid in out:  # someone else answers the reopened pair a few polls later
+            self.waiting.append((self.polls + self.delay, qid, 0.0))
+        return out
+
+
+def test_30_withdrawn_answers_leave_the_labeled_set_and_wait_for_a_new_answer():
+    sink = ListSink()
+    teacher = WithdrawingTeacher(delay=2)
+    learner = Learner(tiny("poll_every=10", "steps=400"), teacher=teacher, sink=sink)
+    learner.run(230)  # session 1 asked at 200, answered at 210, fitted
+    assert learner.labels_used == 10 and learner.labeled_ids == [f"h{i}" for i in range(10)]
+    before = dict(zip(learner.labeled_ids, learner.labels))
+    teacher.take_back = ["h3", "h7"]
+    learner.run(231)  # the poll at step 230 hears of it
+    assert learner.labels_withdrawn == 2 and "h3" in learner.pending and "h7" in learner.pending
+    withdrawn = [r for r in sink.records if r["event"] == "withdrawn"]
+    assert withdrawn == [{"event": "withdrawn", "env_step": 230, "withdrawn": 2, "labels_withdrawn": 2,
+                          "labels_used": 8, "outstanding": 2}]  # fmt: skip
+    assert len(learner.labels) == 8 and "h3" not in learner.labeled_ids
+    learner.run(300)  # the new answers (y = 0) arrive and replace the old ones
+    after = dict(zip(learner.labeled_ids, learner.labels))
+    assert learner.labels_used == 10 and (after["h3"], after["h7"]) == (0.0, 0.0)
+    assert all(after[q] == before[q] for q in before if q not in ("h3", "h7"))
+    fits = [r for r in sink.records if r["event"] == "feedback"]
+    assert fits[-1]["labels_withdrawn"] == 2 and fits[-1]["env_step"] == 240  # refitted with the new answers
+
+
+def test_a_background_fit_lets_the_agent_keep_stepping_and_lands_when_done():
+    sink = ListSink()
+    learner = Learner(tiny("poll_every=10", "steps=400", "fit_in_background=true"), teacher=LateTeacher(delay=2),
+                      sink=sink)  # fmt: skip
+    old = learner.reward_model
+    learner.run(211)  # session 1 asked at 200, answered at 210: the fit starts there, in a thread
+    assert learner.fits == 0 or learner._fit_job is None  # running, or already landed (tiny nets are quick)
+    learner.finish_background_fit()
+    assert learner.fits == 1 and learner.unfitted == 0 and learner.reward_model is not old  # the copy won
+    fits = [r for r in sink.records if r["event"] == "feedback"]
+    assert len(fits) == 1 and fits[0]["labels_used"] == 10 and fits[0]["env_step"] >= 210
+    n = learner.step_count
+    r = learner.reward_model.predict(learner.buffer.obs[:n], learner.buffer.actions[:n])
+    np.testing.assert_allclose(learner.buffer.rewards[:n], r, rtol=1e-5, atol=1e-6)  # relabeled with it
+    learner.run()
+    assert learner.labels_used == 20 and learner.fits == 2 and learner._fit_job is None  # the last one landed

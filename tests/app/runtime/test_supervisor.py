@@ -114,6 +114,9 @@ def test_run_config_reads_presets_sets_and_budget(engine):
     cfg = run_config(run_of(engine, "r1"))
     assert (cfg.loop.env, cfg.loop.method, cfg.loop.unsup_steps) == ("cartpole_swingup", "pebble", 123)
     assert (cfg.loop.feedback_every, cfg.loop.budget) == (77, 4)
+    assert cfg.loop.ask_early and cfg.loop.fit_in_background  # a human run: people should not wait
+    add_run(engine, "r2", config={"set": ["ask_early=false"]})
+    assert not run_config(run_of(engine, "r2")).loop.ask_early  # the config has the last word
 
 
 def test_a_crashing_learner_marks_its_run_failed_with_the_traceback(app, engine):

@@ -165,7 +165,7 @@ def test_my_history_shows_what_i_pressed_as_shown_and_what_i_may_change(client_a
         assert a["choice"] == choice and a["left_url"] == left_url  # as it was shown to me
         assert a["response_ms"] == 4000
     assert [a["can_change"] for a in h["answers"]] == [True, True, False]  # undo window 20 s
-    assert h["today"] == {"labels_today": 3, "median_response_ms": 4000}
+    assert h["today"] == {"labels_today": 3, "median_response_ms": 4000, "gold_answered": 0, "gold_accuracy": None}
     assert set(pressed) == set(ids)
     oldest = h["answers"][-1]["pair_id"]
     assert c.post(f"/api/pairs/{oldest}/undo", headers={"X-CSRFToken": c.csrf}).status_code == 409  # too late

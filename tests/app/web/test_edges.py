@@ -261,3 +261,27 @@ def test_29_a_swapped_answer_reaches_the_learner_in_its_order(client_as, add_pai
     assert set(got) == set(ids)
     assert {pid: got[pid] for pid in ids} == {pid: 0.0 if shown_swapped("test-secret", ann, pid) else 1.0
                                               for pid in ids}  # fmt: skip
+
+
+def test_24_a_password_change_ends_every_other_session(app, client_as, auth_helpers):
+    login, csrf_of = auth_helpers
+    me = client_as(name="pw")
+    other = app.test_client()
+    assert login(other, me.account).status_code == 302  # the same account in a second browser
+    page = me.get("/account/password")
+    assert page.status_code == 200 and b"Change your password" in page.data
+    form = {"csrf_token": me.csrf, "current": "wrong", "new": "a-new-secret-1", "confirm": "a-new-secret-1"}
+    assert me.post("/account/password", data=form).status_code == 400  # the current password first
+    form["current"] = me.account.password
+    assert me.post("/account/password", data={**form, "confirm": "other"}).status_code == 400
+    assert me.post("/account/password", data={**form, "new": "short", "confirm": "short"}).status_code == 400
+    assert other.get("/api/me/progress").status_code == 200  # nothing changed so far
+    done = me.post("/account/password", data=form)
+    assert done.status_code == 200 and b"Password changed" in done.data
+    assert other.get("/api/me/progress").status_code == 401  # the other session ended
+    assert me.get("/api/me/progress").status_code == 200  # this one goes on, on the new version
+    fresh = app.test_client()
+    from tests.app.conftest import Account
+
+    assert login(fresh, Account("pw", me.account.password, "annotator")).status_code == 401
+    assert login(fresh, Account("pw", "a-new-secret-1", "annotator")).status_code == 302

@@ -1,0 +1,81 @@
+"""Which pair an annotator gets next: qualification gold first, then the queue with a little gold mixed in.
+
+Per run (``app.store.gold``): while an annotator is qualifying there, only gold pairs of that run; once
+passed, the run's queue, with a keyed draw at ``Run.gold_rate`` handing a gold pair instead; after failing,
+nothing of that run. An excluded annotator gets nothing. Everything else is ``queries.claim_next``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+from datetime import datetime
+
+from sqlalchemy import exists, func, or_, select
+from sqlmodel import Session
+
+from app.store import gold, queries
+from app.store.models import Annotator, Label, Pair, Run
+
+
+def _draw(seed: str, annotator_id: int, n: int) -> float:
+    """A uniform number in [0, 1) fixed by (annotator, how many answers so far), unpredictable to them."""
+    digest = hmac.new(seed.encode(), f"gold:{annotator_id}:{n}".encode(), hashlib.sha256).digest()
+    return int.from_bytes(digest[:8], "big") / 2**64
+
+
+def _runs_with_work(session: Session, now: datetime) -> list[Run]:
+    """Runs that have ready pairs someone could be given, or gold pairs, oldest first."""
+    has_work = exists().where(  # EXISTS stops at the first such pair of each run (few runs, many pairs)
+        Pair.run_id == Run.id,
+        Pair.render_status == "ready",
+        or_(Pair.labels_count < Pair.labels_wanted, Pair.gold_answer.is_not(None)),
+    )
+    return list(session.exec(select(Run).where(has_work).order_by(Run.created_at, Run.id)).scalars())
+
+
+def next_pair(
+    session: Session,
+    annotator_id: int,
+    now: datetime,
+    lease_s: int,
+    exclude: tuple[str, ...] = (),
+    seed: str = "",
+) -> Pair | None:
+    """Reserve (or hand out, for gold) the next pair for ``annotator_id``; None when there is none for me."""
+    me = session.get(Annotator, annotator_id)
+    if me is None or me.excluded:
+        return None
+    live = gold.live_serve(session, annotator_id, now, exclude)
+    if live is not None:
+        return live
+    allowed: list[str] = []
+    answered = None
+    for run in _runs_with_work(session, now):
+        q = gold.qualification(session, annotator_id, run)
+        if q.status == "provisional" and gold.gold_count(session, run.id) < q.first:
+            gold.ensure_gold(session, run, q.first, now, annotator_id)  # new pairs may make gold now
+            q = gold.qualification(session, annotator_id, run)
+        if q.status == "qualifying":
+            pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude)
+            if pair is not None:
+                return pair
+            continue  # my gold pairs are with me already (the page preloads): the queue waits
+        if q.status == "failed":
+            continue
+        if run.gold_rate > 0:
+            if answered is None:
+                answered = session.exec(
+                    select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)
+                ).scalar_one()
+            if _draw(seed, annotator_id, answered + len(exclude)) < run.gold_rate:
+                pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude)
+                if pair is None:  # I have seen every gold pair: promote one more clear pair, if any
+                    gold.ensure_gold(session, run, gold.gold_count(session, run.id) + 1, now, annotator_id)
+                    pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude)
+                if pair is not None:
+                    return pair
+        allowed.append(run.id)
+    if not allowed:
+        return None
+    return queries.claim_next(session, annotator_id, now, lease_s, exclude, runs=tuple(allowed))

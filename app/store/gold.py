@@ -1,0 +1,273 @@
+"""Gold pairs: pairs with a known answer that qualify new annotators and keep measuring everyone.
+
+A gold pair is a copy of one of the run's pairs (same payload and clips, ``gold_answer`` set,
+``gold_of`` naming the original) with ``labels_wanted = 0``, so the ordinary queue and the learner never
+see it. Gold pairs come from the simulator's true return when one clip is clearly better
+(``Run.gold_margin``) or from a researcher who marks a pair. Each annotator is handed a gold pair through
+a ``GoldServe`` row of their own, since everyone answers the same gold pairs.
+
+Qualification per run: the first ``Run.gold_first`` pairs an annotator gets there are gold; their labels
+count once ``Run.gold_pass`` of those are right, and afterwards gold pairs keep coming at ``gold_rate``
+(``qualification`` says what happens while a run has fewer gold pairs than that).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from datetime import datetime, timedelta, timezone
+
+from sqlalchemy import and_, exists, func, or_, select
+from sqlalchemy.orm import aliased
+from sqlmodel import Session
+
+from app.store.models import Annotator, GoldServe, Label, Pair, Run
+from app.store.payload import decode_payload
+
+GOLD_ANSWERS = ("left", "right")
+#: Automatic gold: a run's ready pairs are looked through at most this often, the newest this many.
+SCAN_EVERY_S = 10.0
+SCAN_LIMIT = 2000
+
+
+def _aware(t: datetime) -> datetime:
+    return t if t.tzinfo is not None else t.replace(tzinfo=timezone.utc)  # SQLite hands back naive UTC
+
+
+@dataclass(frozen=True)
+class Qualification:
+    """Where an annotator stands on one run: ``qualifying``, ``passed`` or ``failed``."""
+
+    status: str  # qualifying | passed | failed | provisional
+    answered: int
+    right: int
+    needed: int  # right answers needed among ``first``
+    first: int
+
+
+def true_returns(pair: Pair) -> tuple[float, float] | None:
+    """The true returns of the two clips (from the learner's metadata, else the payload); None if unknown."""
+    meta = pair.meta or {}
+    if "return_left" in meta and "return_right" in meta:
+        return float(meta["return_left"]), float(meta["return_right"])
+    arrays = decode_payload(pair.payload)
+    if "left_true_rewards" not in arrays or "right_true_rewards" not in arrays:
+        return None
+    return float(arrays["left_true_rewards"].sum()), float(arrays["right_true_rewards"].sum())
+
+
+def relative_margin(returns: tuple[float, float]) -> float:
+    """(R_left - R_right) / (|R_left| + |R_right|): +1 left far better, -1 right, 0 a toss-up."""
+    left, right = returns
+    scale = abs(left) + abs(right)
+    return 0.0 if scale == 0 else (left - right) / scale
+
+
+def gold_id_of(pair: Pair) -> str:
+    """The gold copy's id: shaped like any pair id, so the page cannot tell a gold pair by its id."""
+    return f"{pair.run_id[:12]}-{hashlib.sha256(f'gold:{pair.id}'.encode()).hexdigest()[:20]}"
+
+
+def make_gold(session: Session, pair: Pair, answer: str, now: datetime, by: str) -> Pair:
+    """Copy ``pair`` as a gold pair with ``answer`` (learner's order); ``by`` is "margin" or "researcher"."""
+    if answer not in GOLD_ANSWERS:
+        raise ValueError(f"a gold answer is one of {', '.join(GOLD_ANSWERS)}")
+    if pair.gold_answer is not None:
+        raise ValueError("that pair is a gold pair already")
+    if pair.render_status != "ready" or not pair.left_clip or not pair.right_clip:
+        raise ValueError("only a pair whose clips are ready can be gold")
+    gold_id = gold_id_of(pair)
+    old = session.get(Pair, gold_id)
+    if old is not None:  # marked again: the researcher's answer wins over an automatic one
+        old.gold_answer, old.meta = answer, {**(old.meta or {}), "gold_by": by}
+        session.add(old)
+        return old
+    copy = Pair(
+        id=gold_id, run_id=pair.run_id, env=pair.env, segment_length=pair.segment_length,
+        payload=pair.payload, tags=[*(pair.tags or []), "gold"],
+        meta={**(pair.meta or {}), "teacher": "gold", "gold_by": by},
+        created_at=now, render_status="ready", fps=pair.fps,
+        left_clip=pair.left_clip, right_clip=pair.right_clip,
+        left_clip_webm=pair.left_clip_webm, right_clip_webm=pair.right_clip_webm,
+        labels_wanted=0, gold_answer=answer, gold_of=pair.id,
+    )  # fmt: skip
+    session.add(copy)
+    session.flush()
+    return copy
+
+
+def gold_count(session: Session, run_id: str) -> int:
+    return session.exec(
+        select(func.count()).select_from(Pair).where(Pair.run_id == run_id, Pair.gold_answer.is_not(None))
+    ).scalar_one()
+
+
+def ensure_gold(session: Session, run: Run, want: int, now: datetime, unseen_by: int | None = None) -> int:
+    """Promote the run's clearest ready pairs (true-return margin ≥ ``run.gold_margin``) to gold until it
+    has ``want`` (with ``unseen_by``, only pairs that annotator has not answered, so the new gold is new to
+    them); returns how many gold pairs it has then."""
+    have = gold_count(session, run.id)
+    if have >= want:
+        return have
+    if run.gold_scan_at is not None and (now - _aware(run.gold_scan_at)).total_seconds() < SCAN_EVERY_S:
+        return have  # looked a moment ago: the claims of a busy queue must not rescan it each time
+    run.gold_scan_at = now
+    session.add(run)
+    copied = select(Pair.gold_of).where(Pair.gold_of.is_not(None))
+    where = [Pair.run_id == run.id, Pair.render_status == "ready", Pair.gold_answer.is_(None),
+             Pair.labels_wanted > 0, Pair.id.not_in(copied)]  # fmt: skip
+    if unseen_by is not None:
+        where.append(~_answered_by(unseen_by, Pair.id))
+    candidates = session.exec(  # ids and metadata only (payloads are large), the newest pairs only
+        select(Pair.id, Pair.meta).where(*where).order_by(Pair.created_at.desc()).limit(SCAN_LIMIT)
+    ).all()
+    scored = []
+    for pair_id, meta in candidates:
+        meta = meta or {}
+        if "return_left" not in meta or "return_right" not in meta:
+            pair = session.get(Pair, pair_id)  # imported pairs: the payload has the true rewards
+            returns = true_returns(pair) if pair is not None else None
+        else:
+            returns = float(meta["return_left"]), float(meta["return_right"])
+        if returns is not None and abs(m := relative_margin(returns)) >= run.gold_margin:
+            scored.append((-abs(m), pair_id, "left" if m > 0 else "right"))
+    for _, pair_id, answer in sorted(scored)[: want - have]:
+        make_gold(session, session.get(Pair, pair_id), answer, now, "margin")
+        have += 1
+    return have
+
+
+def _gold_answers(session: Session, annotator_id: int, run_id: str):
+    """(label choice, gold answer) of my answers on the run's gold pairs, oldest first."""
+    return session.exec(
+        select(Label.choice, Pair.gold_answer)
+        .join(Pair, Pair.id == Label.pair_id)
+        .where(Label.annotator_id == annotator_id, Pair.run_id == run_id, Pair.gold_answer.is_not(None))
+        .order_by(Label.id)
+    ).all()
+
+
+def _unanswered_gold(annotator_id: int, run_id: str):
+    return and_(
+        Pair.run_id == run_id, Pair.gold_answer.is_not(None),
+        ~_answered_by(annotator_id, Pair.id), ~_answered_by(annotator_id, Pair.gold_of),
+    )  # fmt: skip
+
+
+def qualification(session: Session, annotator_id: int, run: Run) -> Qualification:
+    """My standing on ``run``.
+
+    ``qualifying``: fewer than ``gold_first`` gold answers, more gold to give me, the pass mark in reach.
+    ``passed`` / ``failed``: after ``gold_first`` gold answers (failed as soon as the mark is out of reach).
+    ``provisional``: the run has no more gold for me yet; judged on the answers there are at the same
+    rate (none: unchecked), so labeling never deadlocks on a run that cannot make gold pairs. My labels
+    count when passed or provisional.
+    """
+    first, needed = max(0, run.gold_first), min(max(0, run.gold_pass), max(0, run.gold_first))
+    if first == 0:
+        return Qualification("passed", 0, 0, 0, 0)
+    answers = _gold_answers(session, annotator_id, run.id)[:first]
+    answered, right = len(answers), sum(choice == g for choice, g in answers)
+    if right + (first - answered) < needed:
+        return Qualification("failed", answered, right, needed, first)
+    if answered >= first:
+        return Qualification("passed", answered, right, needed, first)
+    more = session.exec(
+        select(func.count()).select_from(Pair).where(_unanswered_gold(annotator_id, run.id))
+    ).scalar_one()
+    if more:
+        return Qualification("qualifying", answered, right, needed, first)
+    if answered and right * first < needed * answered:
+        return Qualification("failed", answered, right, needed, first)
+    return Qualification("provisional", answered, right, needed, first)
+
+
+def gold_accuracy(session: Session, annotator_id: int, run_id: str | None = None) -> tuple[int, int]:
+    """(right, answered) over all my gold answers (of one run, or of every run)."""
+    q = (
+        select(Label.choice, Pair.gold_answer)
+        .join(Pair, Pair.id == Label.pair_id)
+        .where(Label.annotator_id == annotator_id, Pair.gold_answer.is_not(None))
+    )
+    if run_id is not None:
+        q = q.where(Pair.run_id == run_id)
+    answers = session.exec(q).all()
+    return sum(c == g for c, g in answers), len(answers)
+
+
+def live_serve(session: Session, annotator_id: int, now: datetime, exclude: tuple[str, ...]) -> Pair | None:
+    """A gold pair handed to me that I have not answered yet and whose serve has not run out."""
+    row = session.exec(
+        select(GoldServe.pair_id)
+        .where(GoldServe.annotator_id == annotator_id, GoldServe.until >= now, GoldServe.pair_id.not_in(exclude),
+               ~_answered_by(annotator_id, GoldServe.pair_id))
+        .order_by(GoldServe.shown_at, GoldServe.id)
+        .limit(1)
+    ).scalar_one_or_none()  # fmt: skip
+    return session.get(Pair, row) if row is not None else None
+
+
+def _answered_by(annotator_id: int, pair_id_column):
+    return exists().where(and_(Label.pair_id == pair_id_column, Label.annotator_id == annotator_id))
+
+
+def serve_gold(
+    session: Session, annotator_id: int, run_id: str, now: datetime, lease_s: int, exclude: tuple[str, ...] = ()
+) -> Pair | None:
+    """Hand me a gold pair of ``run_id`` I have not answered (nor labeled the original of)."""
+    pair = session.exec(
+        select(Pair)
+        .where(_unanswered_gold(annotator_id, run_id), Pair.id.not_in(exclude))
+        .order_by(Pair.created_at, Pair.id)
+        .limit(1)
+    ).scalars().first()
+    if pair is None:
+        return None
+    until = now + timedelta(seconds=lease_s)
+    serve = session.exec(
+        select(GoldServe).where(GoldServe.pair_id == pair.id, GoldServe.annotator_id == annotator_id)
+    ).scalar_one_or_none()
+    if serve is None:
+        serve = GoldServe(pair_id=pair.id, annotator_id=annotator_id, shown_at=now, until=until)
+    else:
+        serve.shown_at, serve.until = now, until
+    session.add(serve)
+    session.flush()
+    return pair
+
+
+def serve_of(session: Session, pair_id: str, annotator_id: int) -> GoldServe | None:
+    """My serve of a gold pair (the gold pair's reservation), if it was handed to me."""
+    return session.exec(
+        select(GoldServe).where(GoldServe.pair_id == pair_id, GoldServe.annotator_id == annotator_id)
+    ).scalar_one_or_none()
+
+
+def gold_copy_answered(annotator_id: int):
+    """SQL: I answered the gold copy of this (ordinary) pair, so I should not be shown it again."""
+    copy = aliased(Pair)
+    return exists().where(copy.gold_of == Pair.id, _answered_by(annotator_id, copy.id))
+
+
+def annotator_gold(session: Session, run: Run | None) -> dict[str, dict]:
+    """Per annotator name: gold answers and how many were right (of ``run``, or of every run), whether
+    they are excluded, and with a run their qualification status there."""
+    q = (
+        select(Annotator.id, Annotator.name, Annotator.excluded, Label.choice, Pair.gold_answer)
+        .outerjoin(Label, Label.annotator_id == Annotator.id)
+        .outerjoin(Pair, and_(Pair.id == Label.pair_id, Pair.gold_answer.is_not(None)))
+        .where(Annotator.role == "annotator")
+    )
+    if run is not None:
+        q = q.where(or_(Pair.run_id == run.id, Pair.id.is_(None)))
+    out: dict[str, dict] = {}
+    for aid, name, excluded, choice, answer in session.exec(q).all():
+        row = out.setdefault(name, {"id": aid, "excluded": bool(excluded), "gold_answered": 0, "gold_right": 0})
+        if answer is not None:
+            row["gold_answered"] += 1
+            row["gold_right"] += choice == answer
+    for row in out.values():
+        if run is not None:
+            row["qualification"] = qualification(session, row["id"], run).status
+        row["gold_accuracy"] = row["gold_right"] / row["gold_answered"] if row["gold_answered"] else None
+    return out
