@@ -33,7 +33,9 @@ from app.store.payload import encode_payload
 from app.store.users import create_user
 
 
-def _seed(engine, n_pairs: int) -> None:
+def _seed(engine, n_pairs: int, gold: bool = False) -> None:
+    """``n_pairs`` ready pairs of one run. With ``gold``, every third pair is clearly one-sided (automatic
+    gold) and the run qualifies on 5 gold pairs with a pass mark of 0 (these annotators answer blindly)."""
     import numpy as np
 
     arrays = {
@@ -48,7 +50,8 @@ def _seed(engine, n_pairs: int) -> None:
     }
     blob, now = encode_payload(arrays), datetime.now(timezone.utc)
     with Session(engine) as s:
-        s.add(Run(id="load", env="walker_walk", method="pebble", status="running", budget=n_pairs))
+        s.add(Run(id="load", env="walker_walk", method="pebble", status="running", budget=n_pairs,
+                  gold_first=5 if gold else 0, gold_pass=0, gold_rate=0.05))  # fmt: skip
         s.flush()
         for i in range(n_pairs):
             s.add(
@@ -59,6 +62,7 @@ def _seed(engine, n_pairs: int) -> None:
                     segment_length=50,
                     payload=blob,
                     render_status="ready",
+                    meta={"return_left": 10.0 if gold and i % 3 == 0 else 0.0, "return_right": 0.0},
                     left_clip="a.mp4",
                     right_clip="b.mp4",
                     created_at=now + timedelta(microseconds=i),
@@ -107,14 +111,15 @@ def _annotator(base: str, name: str, password: str, until: float, out: dict, pac
         out["codes"].append(code)
 
 
-def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0) -> dict:
-    """Run the load check and return (and write) its summary (``pace`` > 0: one label per ``pace`` s each)."""
+def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold: bool = False) -> dict:
+    """Run the load check and return (and write) its summary (``pace`` > 0: one label per ``pace`` s each;
+    ``gold``: with qualification and gold pairs, see ``_seed``)."""
     from waitress import create_server
 
     inst = Path(tempfile.mkdtemp(prefix="preflab-load-"))
     app = create_app(Settings(instance_path=inst, secret_key="load"))
     engine = app.extensions["preflab.engine"]
-    _seed(engine, 200_000 if seconds > 30 and not pace else 50_000)
+    _seed(engine, 200_000 if seconds > 30 and not pace else 50_000, gold)
     passwords = {f"a{i}": db.transact(engine, create_user, f"a{i}", "annotator") for i in range(annotators)}
     srv = create_server(app, host="127.0.0.1", port=0, threads=8)
     threading.Thread(target=srv.run, daemon=True).start()
@@ -132,11 +137,16 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0) -> di
     srv.close()
     with Session(engine) as s:
         rows = s.exec(select(func.count()).select_from(Label)).scalar_one()
-        doubled = s.exec(
+        doubled = s.exec(  # gold pairs are answered by everyone: only ordinary pairs can be doubled
             select(func.count()).select_from(
-                select(Label.pair_id).group_by(Label.pair_id).having(func.count() > 1).subquery()
+                select(Label.pair_id).join(Pair, Pair.id == Label.pair_id).where(Pair.gold_answer.is_(None))
+                .group_by(Label.pair_id).having(func.count() > 1).subquery()
             )
         ).scalar_one()
+        gold_answers = s.exec(
+            select(func.count()).select_from(Label).join(Pair, Pair.id == Label.pair_id)
+            .where(Pair.gold_answer.is_not(None))
+        ).scalar_one()  # fmt: skip
 
     def pct(xs, q):
         return round(statistics.quantiles(xs, n=100)[q - 1] * 1000, 2) if len(xs) > 1 else None
@@ -149,6 +159,8 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0) -> di
         "label_rows": rows,
         "non_201": sorted(set(c for c in out["codes"] if c != 201)),
         "pairs_labeled_twice": doubled,
+        "gold": gold,
+        "gold_answers": gold_answers,
         "next_ms_p50": pct(out["next"], 50),
         "next_ms_p95": pct(out["next"], 95),
         "label_ms_p50": pct(out["label"], 50),
@@ -156,7 +168,7 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0) -> di
         "lost": out["codes"].count(201) - rows,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    name = f"labels_paced_{pace:g}s.json" if pace else "labels_load.json"
+    name = (f"labels_paced_{pace:g}s" if pace else "labels_load") + ("_gold" if gold else "") + ".json"
     (out_dir / name).write_text(json.dumps(summary, indent=2) + "\n")
     engine.dispose()
     return summary
@@ -168,7 +180,8 @@ if __name__ == "__main__":
     ap.add_argument("--seconds", type=float, default=60)
     ap.add_argument("--out", type=Path, default=Path("bench-out"))
     ap.add_argument("--pace", type=float, default=0.0, help="seconds between one annotator's labels (0: saturate)")
+    ap.add_argument("--gold", action="store_true", help="qualification and gold pairs on (see _seed)")
     args = ap.parse_args()
     if args.pace < 0 or args.annotators < 1 or args.seconds <= 0:
         ap.error("--pace must be >= 0, --annotators >= 1, --seconds > 0")
-    print(json.dumps(run(args.annotators, args.seconds, args.out, args.pace), indent=2))
+    print(json.dumps(run(args.annotators, args.seconds, args.out, args.pace, args.gold), indent=2))

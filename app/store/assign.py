@@ -53,9 +53,11 @@ def next_pair(
     answered = None
     for run in _runs_with_work(session, now):
         q = gold.qualification(session, annotator_id, run)
-        if q.status == "provisional" and gold.gold_count(session, run.id) < q.first:
-            gold.ensure_gold(session, run, q.first, now, annotator_id)  # new pairs may make gold now
-            q = gold.qualification(session, annotator_id, run)
+        provisional = q.status == "provisional"  # no gold left for me in this run, as of now
+        if provisional and gold.scan_due(run, now) and (had := gold.gold_count(session, run.id)) < q.first:
+            if gold.ensure_gold(session, run, q.first, now, annotator_id) > had:  # new pairs made gold
+                q = gold.qualification(session, annotator_id, run)
+                provisional = q.status == "provisional"
         if q.status == "qualifying":
             pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude)
             if pair is not None:
@@ -63,7 +65,7 @@ def next_pair(
             continue  # my gold pairs are with me already (the page preloads): the queue waits
         if q.status == "failed":
             continue
-        if run.gold_rate > 0:
+        if run.gold_rate > 0 and not provisional:  # provisional: nothing to draw until a new scan
             if answered is None:
                 answered = session.exec(
                     select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)

@@ -102,6 +102,11 @@ def gold_count(session: Session, run_id: str) -> int:
     ).scalar_one()
 
 
+def scan_due(run: Run, now: datetime) -> bool:
+    """Whether the run's pairs may be looked through for automatic gold again (``SCAN_EVERY_S``)."""
+    return run.gold_scan_at is None or (now - _aware(run.gold_scan_at)).total_seconds() >= SCAN_EVERY_S
+
+
 def ensure_gold(session: Session, run: Run, want: int, now: datetime, unseen_by: int | None = None) -> int:
     """Promote the run's clearest ready pairs (true-return margin ≥ ``run.gold_margin``) to gold until it
     has ``want`` (with ``unseen_by``, only pairs that annotator has not answered, so the new gold is new to
@@ -109,7 +114,7 @@ def ensure_gold(session: Session, run: Run, want: int, now: datetime, unseen_by:
     have = gold_count(session, run.id)
     if have >= want:
         return have
-    if run.gold_scan_at is not None and (now - _aware(run.gold_scan_at)).total_seconds() < SCAN_EVERY_S:
+    if not scan_due(run, now):
         return have  # looked a moment ago: the claims of a busy queue must not rescan it each time
     run.gold_scan_at = now
     session.add(run)
@@ -244,9 +249,15 @@ def serve_of(session: Session, pair_id: str, annotator_id: int) -> GoldServe | N
 
 
 def gold_copy_answered(annotator_id: int):
-    """SQL: I answered the gold copy of this (ordinary) pair, so I should not be shown it again."""
-    copy = aliased(Pair)
-    return exists().where(copy.gold_of == Pair.id, _answered_by(annotator_id, copy.id))
+    """SQL: I answered the gold copy of this (ordinary) pair, so I should not be shown it again. An
+    uncorrelated subquery (the originals of my gold answers, a short list), evaluated once per query."""
+    mine = select(_COPY.gold_of).join(Label, Label.pair_id == _COPY.id).where(
+        Label.annotator_id == annotator_id, _COPY.gold_of.is_not(None)
+    )
+    return Pair.id.in_(mine)
+
+
+_COPY = aliased(Pair, name="gold_copy")  # built once: constructing SQL expressions costs ~1 ms each
 
 
 def annotator_gold(session: Session, run: Run | None) -> dict[str, dict]:

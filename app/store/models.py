@@ -96,6 +96,7 @@ class Pair(SQLModel, table=True):
     __table_args__ = (
         Index("ix_pairs_queue", "render_status", "created_at", "id"),  # walk the queue in order, stop early
         Index("ix_pairs_reserved", "reserved_by", "reserved_until"),  # "my live reservation" lookups
+        Index("ix_pairs_gold", "run_id", "gold_answer"),  # a run's gold pairs among its many others
     )
 
     id: str = Field(primary_key=True)  # the pair_id of the JSONL contract

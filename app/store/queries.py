@@ -62,6 +62,7 @@ def claim_next(
     postgres = session.get_bind().dialect.name == "postgresql"
     until = now + timedelta(seconds=lease_s)
     tried: list[str] = []
+    unseen = ~gold_copy_answered(annotator_id)  # once, not per candidate: building SQL costs CPU
     for _ in range(CANDIDATES):
         wanted = (
             select(Pair.id)
@@ -70,7 +71,7 @@ def claim_next(
                 Pair.labels_count < Pair.labels_wanted,
                 _free(now),
                 _not_labeled_by(annotator_id),
-                ~gold_copy_answered(annotator_id),  # seen already, as a gold pair
+                unseen,  # not seen already, as a gold pair
                 Pair.id.not_in(tuple(exclude) + tuple(tried)),
                 in_runs,
             )
