@@ -103,6 +103,15 @@ def server(tmp_path, request):
 
 UNLOCKED = "() => !document.getElementById('labeler').classList.contains('unwatched')"
 
+def log_in(page, server) -> None:
+    """Log the annotator in through the form; the task box comes first."""
+    page.goto(server["url"] + "/login")
+    page.fill("input[name=username]", "ann")
+    page.fill("input[name=password]", server["password"])
+    page.click("button[type=submit]")
+    page.wait_for_selector("#intro:not([hidden])")
+
+
 SYNC_JS = """() => {
   const [a, b] = document.querySelectorAll('#clips video');
   return {ready: [a.readyState, b.readyState], t: [a.currentTime, b.currentTime],
@@ -120,13 +129,9 @@ def test_label_three_pairs_with_keyboard(server, tmp_path):
         errors: list[str] = []
         page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
         page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(server["url"] + "/login")
-        page.fill("input[name=username]", "ann")
-        page.fill("input[name=password]", server["password"])
-        page.click("button[type=submit]")
-        page.wait_for_url(server["url"] + "/")
+        log_in(page, server)
+        assert page.url == server["url"] + "/"
         # The task comes first: env and instruction, clips hidden, answer keys do nothing until Enter.
-        page.wait_for_selector("#intro:not([hidden])")
         assert "walker_walk" in page.inner_text("#intro-title")
         assert page.inner_text("#intro-text") == "The better clip walks forward faster while staying upright."
         assert page.is_hidden("#answers") and page.evaluate("document.activeElement.id") == "intro-start"
@@ -219,11 +224,7 @@ def test_keys_wait_for_watching_and_focused_controls_keep_their_keys(server, tmp
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         posted: list[str] = []
         page.on("request", lambda r: posted.append(r.url) if r.method == "POST" and "/label" in r.url else None)
-        page.goto(server["url"] + "/login")
-        page.fill("input[name=username]", "ann")
-        page.fill("input[name=password]", server["password"])
-        page.click("button[type=submit]")
-        page.wait_for_selector("#intro:not([hidden])")
+        log_in(page, server)
         page.keyboard.press("Enter")
         page.wait_for_function("() => document.querySelectorAll('#clips video').length === 2")
         first = page.get_attribute("#labeler", "data-pair-id")
@@ -294,11 +295,7 @@ def test_gold_pairs_come_first_and_an_empty_queue_says_why(server, tmp_path):
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(server["url"] + "/login")
-        page.fill("input[name=username]", "ann")
-        page.fill("input[name=password]", server["password"])
-        page.click("button[type=submit]")
-        page.wait_for_selector("#intro:not([hidden])")
+        log_in(page, server)
         page.keyboard.press("Enter")
         seen = []
         for _ in range(4):  # two gold pairs, then the two ordinary pairs I did not see as gold
