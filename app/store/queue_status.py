@@ -12,7 +12,7 @@ from datetime import datetime
 from sqlalchemy import and_, func, select
 from sqlmodel import Session
 
-from app.store.gold import qualification
+from app.store.gold import gold_copy_answered, qualification
 from app.store.models import Annotator, Label, Pair, Run
 
 #: Seconds a freshly asked pair needs before it can be shown (render of the first pair; measured 0.5–2 s).
@@ -51,7 +51,8 @@ def why_empty(session: Session, annotator_id: int, now: datetime) -> EmptyQueue:
     runs = [r for r in runs if standing[r.id].status != "failed"]
     ids = [r.id for r in runs]
     mine = select(Label.pair_id).where(Label.annotator_id == annotator_id)
-    open_pairs = and_(Pair.run_id.in_(ids), Pair.labels_count < Pair.labels_wanted, Pair.id.not_in(mine))
+    open_pairs = and_(Pair.run_id.in_(ids), Pair.labels_count < Pair.labels_wanted, Pair.id.not_in(mine),
+                      ~gold_copy_answered(annotator_id))  # not the originals of gold pairs I answered
     rendering = _count(session, open_pairs, Pair.render_status.in_(("pending", "rendering")))
     if rendering:
         return EmptyQueue("rendering", f"{_pairs(rendering)} being prepared; the first is ready in a few seconds.", 2)
