@@ -28,12 +28,20 @@ UNFINISHED = ("created", "running", "stopped")
 
 
 def ensure_researcher(s: Session) -> str | None:
-    """Create the first researcher if there is none; returns its new password (else None)."""
+    """Create the first researcher if there is none; returns its new password (else None). Several
+    processes starting at once on an empty database make one: the losers of the race on the unique name
+    (a concurrent insert, or one committed since the check) get None."""
+    from sqlalchemy.exc import IntegrityError
+
     from app.store.users import create_user
 
     if s.exec(select(Annotator.id).where(Annotator.role == "researcher")).first() is not None:
         return None
-    return create_user(s, FIRST_RESEARCHER, "researcher")
+    try:
+        with s.begin_nested():  # a savepoint: the failed insert leaves the transaction usable
+            return create_user(s, FIRST_RESEARCHER, "researcher")
+    except (IntegrityError, ValueError):
+        return None
 
 
 def ensure_run(

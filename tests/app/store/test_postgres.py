@@ -134,3 +134,38 @@ def test_barrier_claims_distinct_on_postgres(pg_url, pair_inserter):
     won = [p for p in got.values() if p]
     assert len(won) == 6 and len(set(won)) == 6
     engine.dispose()
+
+
+def test_processes_starting_at_once_make_one_first_researcher(pg_url):
+    """Issue 13: web processes starting together on an empty database create one researcher, not two."""
+    import threading
+
+    from sqlalchemy import func, select
+    from sqlmodel import Session
+
+    from app.runtime.serve import ensure_researcher
+    from app.store.migrations import migrate
+    from app.store.models import Annotator
+
+    engine = make_engine(pg_url)
+    migrate(engine)
+    n = 8
+    barrier, got, errors = threading.Barrier(n), [], []
+
+    def start():
+        barrier.wait()
+        try:
+            got.append(transact(engine, ensure_researcher))
+        except Exception as exc:  # noqa: BLE001 - a crash of a starting process is the failure
+            errors.append(repr(exc))
+
+    threads = [threading.Thread(target=start) for _ in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert len(got) == n and sum(p is not None for p in got) == 1
+    with Session(engine) as s:
+        assert s.exec(select(func.count()).select_from(Annotator).where(Annotator.role == "researcher")).one() == (1,)
+    engine.dispose()
