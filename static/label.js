@@ -329,7 +329,7 @@ function say(text, canUndo) {
 async function refreshProgress() {
   const { status, data } = await api("GET", "/api/me/progress");
   if (status === 200) {
-    const left = data.queue_left === 1 ? "1 pair" : `${data.queue_left} pairs`;
+    const left = data.queue_left_more ? `${data.queue_left}+ pairs` : data.queue_left === 1 ? "1 pair" : `${data.queue_left} pairs`;
     $("progress").textContent = `Today: ${data.done_today} labeled · ${left} left in the queue`;
   }
 }

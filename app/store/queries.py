@@ -268,7 +268,12 @@ class Progress:
 
     done_today: int
     done_total: int
-    queue_left: int
+    queue_left: int  # at most QUEUE_LEFT_CAP
+    queue_left_more: bool = False  # more than QUEUE_LEFT_CAP are left ("1000+")
+
+
+#: The progress line counts the pairs left for me up to this many ("1000+" beyond).
+QUEUE_LEFT_CAP = 1000
 
 
 def progress(session: Session, annotator_id: int, now: datetime) -> Progress:
@@ -277,9 +282,8 @@ def progress(session: Session, annotator_id: int, now: datetime) -> Progress:
     mine = select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)
     today = session.exec(mine.where(Label.created_at >= midnight)).scalar_one()
     total = session.exec(mine).scalar_one()
-    left = session.exec(
-        select(func.count())
-        .select_from(Pair)
+    open_for_me = (
+        select(Pair.id)
         .where(
             Pair.render_status == "ready",
             Pair.labels_count < Pair.labels_wanted,
@@ -287,8 +291,11 @@ def progress(session: Session, annotator_id: int, now: datetime) -> Progress:
             _not_labeled_by(annotator_id),
             ~gold_copy_answered(annotator_id),
         )
-    ).scalar_one()
-    return Progress(done_today=today, done_total=total, queue_left=left)
+        .limit(QUEUE_LEFT_CAP + 1)  # the per-row checks stop here: a count of 50k pairs took 55 ms
+    )
+    left = session.exec(select(func.count()).select_from(open_for_me.subquery())).scalar_one()
+    return Progress(done_today=today, done_total=total, queue_left=min(left, QUEUE_LEFT_CAP),
+                    queue_left_more=left > QUEUE_LEFT_CAP)  # fmt: skip
 
 
 def labels_after(session: Session, run_id: str, after_id: int, settled_before: datetime) -> list[Label]:

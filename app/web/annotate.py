@@ -138,6 +138,9 @@ def my_history():
 
 @bp.get("/api/me/progress")
 def my_progress():
-    """My answers today and in all, and how many pairs are left for me."""
+    """My answers today and in all, and how many pairs are left for me (counted up to 1,000)."""
     p = queries.progress(db.session(), _me(), _settings().clock())
-    return jsonify({"done_today": p.done_today, "done_total": p.done_total, "queue_left": p.queue_left})
+    body = {"done_today": p.done_today, "done_total": p.done_total, "queue_left": p.queue_left}
+    if p.queue_left_more:
+        body["queue_left_more"] = True  # more than queue_left: the page shows "1000+"
+    return jsonify(body)
