@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from datetime import timedelta
 from pathlib import Path
 
 from flask import Flask, jsonify, render_template, request
 from werkzeug.exceptions import HTTPException
 
-from app.config import Settings
+from app.config import Settings, utcnow
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -45,6 +46,11 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
     from app.web import annotate, auth, media, research
 
     db.init_app(app, settings.database_url, settings.sqlite_busy_ms)
+    if settings.clock is utcnow:  # not a test's clock: on a server database, the server's time
+        from app.store.engine import database_clock
+
+        settings = replace(settings, clock=database_clock(app.extensions["preflab.engine"], utcnow))
+        app.config["PREFLAB"] = settings
 
     @app.before_request
     def _body_caps():

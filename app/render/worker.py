@@ -22,7 +22,7 @@ from sqlalchemy import and_, case, func, or_, select, update
 from sqlmodel import Session
 
 from app.config import utcnow
-from app.store.engine import make_engine, transact
+from app.store.engine import database_clock, make_engine, transact
 from app.store.models import Pair
 from app.store.payload import decode_payload
 
@@ -152,6 +152,8 @@ def run_worker(
             signal.signal(sig, lambda *_: stop.set())  # finish the pair in hand, then leave
     select_gl_backend()
     engine = make_engine(db_url)
+    if clock is utcnow:  # render leases by the database's time: hosts' clocks may differ
+        clock = database_clock(engine, utcnow)
     Path(media_dir).mkdir(parents=True, exist_ok=True)
     sweep_temps(Path(media_dir))
     done = 0

@@ -26,7 +26,7 @@ from sqlmodel import Session
 
 from app.config import utcnow
 from app.runtime.human_teacher import SQLTeacher
-from app.store.engine import make_engine, transact
+from app.store.engine import database_clock, make_engine, transact
 from app.store.lease import HEARTBEAT_S, LeaseHeld, acquire, holder_id, note_resume, release, renew
 from app.store.migrations import migrate
 from app.store.models import Run
@@ -64,7 +64,7 @@ def run_config(run: Run):
     return apply_overrides(cfg, sets)
 
 
-def make_teacher(engine: Engine, run: Run, cfg, undo_window_s: float) -> SQLTeacher:
+def make_teacher(engine: Engine, run: Run, cfg, undo_window_s: float, clock=utcnow) -> SQLTeacher:
     """The SQL teacher of a run; its oracle (for oracle/mixed mode) is ``cfg.loop.teacher``'s spec."""
     from learner.teachers import make_teacher as scripted
 
@@ -76,6 +76,7 @@ def make_teacher(engine: Engine, run: Run, cfg, undo_window_s: float) -> SQLTeac
         lc.segment_length,
         labels_wanted=max(1, int(raw_k(run))),
         undo_window_s=undo_window_s,
+        clock=clock,
         oracle=scripted(lc.teacher, seed=lc.seed + 7),
         oracle_spec=f"scripted({lc.teacher})",
         seed=lc.seed + 11,
@@ -108,9 +109,11 @@ def set_status(
 class Heartbeat(threading.Thread):
     """Renews the lease and reports progress; sets ``stop`` when the lease is lost or the run stopped."""
 
-    def __init__(self, engine: Engine, run_id: str, holder: str, sink: SQLSink, stop: threading.Event):
+    def __init__(self, engine: Engine, run_id: str, holder: str, sink: SQLSink, stop: threading.Event,
+                 clock=utcnow):  # fmt: skip
         super().__init__(name="heartbeat", daemon=True)
         self.engine, self.run_id, self.holder, self.sink, self.stop = engine, run_id, holder, sink, stop
+        self.clock = clock
         self.learner = None
         self.done = threading.Event()
 
@@ -118,7 +121,7 @@ class Heartbeat(threading.Thread):
         last: tuple[float, int] | None = None  # (monotonic time, env steps) at the previous beat
         while not self.done.wait(HEARTBEAT_S):
             try:
-                if not transact(self.engine, renew, self.run_id, self.holder, utcnow()):
+                if not transact(self.engine, renew, self.run_id, self.holder, self.clock()):
                     print(
                         f"learner {self.holder}: lease of run {self.run_id} lost; stopping", file=sys.stderr
                     )
@@ -143,17 +146,18 @@ def main(run_id: str, db_url: str, instance: str, undo_window_s: float = 20) -> 
 
     engine = make_engine(db_url)
     migrate(engine)
+    clock = database_clock(engine, utcnow)  # leases by the database's time: hosts' clocks may differ
     holder = holder_id()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())  # finish the step, checkpoint, exit
     try:
-        transact(engine, acquire, run_id, holder, utcnow())
+        transact(engine, acquire, run_id, holder, clock())
     except LeaseHeld as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BUSY
-    sink = SQLSink(engine, run_id)
-    beat = Heartbeat(engine, run_id, holder, sink, stop)
+    sink = SQLSink(engine, run_id, clock=clock)
+    beat = Heartbeat(engine, run_id, holder, sink, stop, clock)
     beat.start()
     try:
         with Session(engine) as s:
@@ -161,7 +165,7 @@ def main(run_id: str, db_url: str, instance: str, undo_window_s: float = 20) -> 
             if run is None:
                 raise LookupError(f"unknown run {run_id}")
         cfg = run_config(run)
-        teacher = make_teacher(engine, run, cfg, undo_window_s)
+        teacher = make_teacher(engine, run, cfg, undo_window_s, clock)
         learner = Learner.resume(cfg, checkpoint_dir(instance, run_id), teacher=teacher, sink=sink)
         transact(engine, note_resume, run_id, holder, learner.step_count, learner.labels_used)
         sink.progress(learner.step_count, learner.labels_used, learner.outstanding)

@@ -11,9 +11,10 @@ import random
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from datetime import datetime, timezone
 from typing import TypeVar
 
-from sqlalchemy import Engine, event
+from sqlalchemy import Engine, event, text
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.pool import StaticPool
 from sqlmodel import Session, create_engine
@@ -82,3 +83,18 @@ def transact(engine: Engine, fn: Callable[..., T], *args, **kwargs) -> T:
                 raise
             time.sleep(0.05 * (2**attempt) * (1 + random.random()))
     raise AssertionError("unreachable")
+
+
+def database_clock(engine: Engine, fallback: Callable[[], datetime]) -> Callable[[], datetime]:
+    """A clock that reads the database server's time (aware UTC), so processes on hosts whose clocks
+    differ by a few seconds agree on leases and reservations; for SQLite, which lives on this host,
+    ``fallback`` itself (the host's clock)."""
+    if engine.dialect.name == "sqlite":
+        return fallback
+
+    def now() -> datetime:
+        with engine.connect() as conn:
+            value = conn.execute(text("SELECT CURRENT_TIMESTAMP")).scalar_one()
+        return value.astimezone(timezone.utc) if value.tzinfo else value.replace(tzinfo=timezone.utc)
+
+    return now

@@ -169,3 +169,29 @@ def test_processes_starting_at_once_make_one_first_researcher(pg_url):
     with Session(engine) as s:
         assert s.exec(select(func.count()).select_from(Annotator).where(Annotator.role == "researcher")).one() == (1,)
     engine.dispose()
+
+
+def test_processes_take_the_time_from_the_database_server(pg_url, tmp_path):
+    """Issue 13: leases and reservations use the database's clock, so hosts whose clocks differ agree.
+    Here: the clock the app, the learner and the render workers get reads the server's CURRENT_TIMESTAMP."""
+    from datetime import datetime, timezone
+
+    from sqlalchemy import text as sql
+
+    from app.config import utcnow
+    from app.store.engine import database_clock
+
+    engine = make_engine(pg_url)
+    with engine.connect() as c:  # this host's clock may be wrong (below: years off); the server's counts
+        server = c.execute(sql("SELECT CURRENT_TIMESTAMP")).scalar_one()
+    skewed = lambda: datetime.now(timezone.utc).replace(year=2000)  # noqa: E731 - a wrong local clock
+    clock = database_clock(engine, skewed)
+    got = clock()
+    assert got.tzinfo is not None and abs((got - server).total_seconds()) < 5 and got.year != 2000
+    app = create_app(Settings(instance_path=tmp_path, secret_key="k", database_url=pg_url))
+    assert app.config["PREFLAB"].clock is not utcnow and abs((app.config["PREFLAB"].clock() - got).total_seconds()) < 5
+    sqlite = make_engine(f"sqlite:///{tmp_path / 'x.sqlite'}")
+    assert database_clock(sqlite, skewed) is skewed  # SQLite lives on this host: its clock is the host's
+    engine.dispose()
+    sqlite.dispose()
+    app.extensions["preflab.engine"].dispose()
