@@ -24,6 +24,7 @@ from app.store.engine import transact
 from app.store.models import Annotator, Run
 
 FIRST_RESEARCHER = "researcher"
+ROLES = ("all", "web", "render", "learner")
 UNFINISHED = ("created", "running", "stopped")
 
 
@@ -103,10 +104,15 @@ def build_config(env: str, method: str, overrides: tuple[str, ...]):
     help="Render worker processes; one renders a Meta-World pair in ~2.1 s here, just slower than 2 s a label.",
 )
 @click.option("--undo-seconds", default=20, show_default=True, help="Undo window; labels are used after it.")
+@click.option(
+    "--role", type=click.Choice(ROLES), default="all", show_default=True,
+    help="all: everything here; web: the web server only; render: render workers only; learner: learners "
+         "only. Roles share nothing but --db (clips: see docs).",
+)  # fmt: skip
 def serve_command(
-    env, method, teacher, db_url, media_dir, host, port, overrides, threads, render_workers, undo_seconds
+    env, method, teacher, db_url, media_dir, host, port, overrides, threads, render_workers, undo_seconds, role
 ) -> None:
-    """Run PrefLab: web server, render worker(s) and the learner, until Ctrl-C / SIGTERM."""
+    """Run PrefLab: web server, render worker(s) and the learner, until Ctrl-C / SIGTERM (``--role``: a part)."""
     from waitress import create_server
 
     from app import create_app
@@ -118,39 +124,52 @@ def serve_command(
     ).resolved()
     app = create_app(settings)  # migrates the database
     engine = app.extensions["preflab.engine"]
-    password = transact(engine, ensure_researcher)
-    config = {"preset": "cpu", "set": list(overrides)}
-    run, reused = transact(engine, ensure_run, env, method, teacher, cfg.loop.budget, config)
-    if reused and json.loads(run.config_json or "{}") != config:
-        click.echo(f"note: run {run.id} keeps the config it was created with: {run.config_json}")
-    server = create_server(app, host=host, port=port, threads=threads, clear_untrusted_proxy_headers=True)
-    url = f"http://{host}:{server.effective_port}/"
-    sup = Supervisor(
-        settings.database_url,
-        settings.instance_path,
-        settings.media_dir,
-        render_workers=render_workers,
-        undo_seconds=undo_seconds,
-        log=lambda m: click.echo(m, err=True),
-    )
+    password = transact(engine, ensure_researcher) if role in ("all", "web") else None
+    if role == "all":  # split roles: researchers create runs on the dashboard
+        config = {"preset": "cpu", "set": list(overrides)}
+        run, reused = transact(engine, ensure_run, env, method, teacher, cfg.loop.budget, config)
+        if reused and json.loads(run.config_json or "{}") != config:
+            click.echo(f"note: run {run.id} keeps the config it was created with: {run.config_json}")
+    server = web = sup = None
+    if role in ("all", "web"):
+        server = create_server(app, host=host, port=port, threads=threads, clear_untrusted_proxy_headers=True)
+        web = threading.Thread(target=server.run, name="waitress", daemon=True)
+    if role != "web":
+        sup = Supervisor(
+            settings.database_url,
+            settings.instance_path,
+            settings.media_dir,
+            render_workers=render_workers if role in ("all", "render") else 0,
+            run_learners=role in ("all", "learner"),
+            undo_seconds=undo_seconds,
+            log=lambda m: click.echo(m, err=True),
+        )
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    web = threading.Thread(target=server.run, name="waitress", daemon=True)
-    sup.start()
-    web.start()
+    if sup is not None:
+        sup.start()
+    if web is not None:
+        web.start()
     if password:
         click.echo(f"first researcher: {FIRST_RESEARCHER}  one-time password: {password}")
-    click.echo(f"run {run.id} ({run.env}, {run.method}, teacher {run.teacher}){' resumed' if reused else ''}")
-    click.echo(f"PrefLab serving on {url}  (pid {os.getpid()}; Ctrl-C to stop)", color=False)
+    if role == "all":
+        click.echo(f"run {run.id} ({run.env}, {run.method}, teacher {run.teacher}){' resumed' if reused else ''}")
+    if server is not None:
+        url = f"http://{host}:{server.effective_port}/"
+        click.echo(f"PrefLab serving on {url}  (pid {os.getpid()}; role {role}; Ctrl-C to stop)", color=False)
+    else:
+        click.echo(f"PrefLab role {role} on {engine.url.render_as_string(hide_password=True)} (pid {os.getpid()})")
     try:
         while not done.wait(0.5):
-            if not web.is_alive():
+            if web is not None and not web.is_alive():
                 raise click.ClickException("the web server stopped")
     finally:
         click.echo("stopping: learners checkpoint, render workers finish their clip ...", err=True)
-        sup.stop()
-        server.close()
+        if sup is not None:
+            sup.stop()
+        if server is not None:
+            server.close()
         engine.dispose()
         click.echo("stopped", err=True)
 

@@ -90,6 +90,8 @@ class Supervisor:
     max_restarts: int = 5
     learner_nice: int = 10
     """Niceness of learners: training is batch work, while pages and render workers keep people waiting."""
+    run_learners: bool = True
+    """Start learners for running runs (False: a ``--role render`` process keeps render workers only)."""
     log: callable = print  # type: ignore[valid-type]
     learners: dict[str, Child] = field(default_factory=dict)
     workers: list[Child] = field(default_factory=list)
@@ -152,7 +154,7 @@ class Supervisor:
                 return
             self._reap_learners()
             now = time.monotonic()
-            for run_id in sorted(running - set(self.learners)):
+            for run_id in sorted(running - set(self.learners) if self.run_learners else ()):
                 if now >= self.not_before.get(run_id, 0):
                     self._start_learner(run_id)
             for run_id, c in self.learners.items():

@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
+import time
 from datetime import timedelta
 
 import pytest
@@ -178,3 +180,35 @@ def test_supervisor_restarts_a_killed_learner_from_its_checkpoint_and_stops_clea
         sup.stop()
     assert children and not any(alive(p) for p in children)
     assert not alive(pids["r1"])
+
+
+def test_a_render_role_supervisor_starts_no_learner(app, engine):
+    """Issue 13: ``--role render`` keeps render workers only; a running run's learner is another host's job."""
+    add_run(engine)
+    sup = Supervisor(str(engine.url), app.instance_path, app.config["PREFLAB"].media_dir, render_workers=1,
+                     run_learners=False, log=lambda m: None)  # fmt: skip
+    try:
+        sup.tick()
+        assert sup.learners == {} and len(sup.workers) == 1 and lease_of(engine, "r1") is None
+    finally:
+        sup.stop()
+
+
+def test_serve_role_web_runs_the_web_server_only(tmp_path):
+    """``preflab serve --role web``: pages and the first researcher, no learner, no render worker, no run."""
+    import requests
+
+    from app.bench.serve import ServeProcess
+
+    srv = ServeProcess(tmp_path / "instance", ["--role", "web"]).start()
+    try:
+        assert requests.get(srv.url + "/healthz", timeout=10).json() == {"ok": True}
+        assert srv.password  # the first researcher is made by a web process
+        time.sleep(2)
+        assert srv.children() == []  # nothing spawned
+        assert any("role web" in line for line in srv.lines)
+    finally:
+        assert srv.stop() == 0
+    con = sqlite3.connect(tmp_path / "instance" / "preflab.sqlite")
+    assert con.execute("SELECT COUNT(*) FROM runs").fetchone() == (0,)
+    con.close()
