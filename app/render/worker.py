@@ -22,6 +22,8 @@ from sqlalchemy import and_, case, func, or_, select, update
 from sqlmodel import Session
 
 from app.config import utcnow
+from app.store.clips import clips_in_database
+from app.store.clips import store as store_clips
 from app.store.engine import database_clock, make_engine, transact
 from app.store.models import Pair
 from app.store.payload import decode_payload
@@ -111,9 +113,11 @@ def ready_backlog(session: Session, now: datetime) -> int:
     ).scalar_one()
 
 
-def finish_pair(session: Session, pair_id: str, worker: str, clips: dict[str, str | None], fps: int) -> bool:
-    """Record the clips and mark the pair ready, if ``worker`` still holds its lease."""
-    return (
+def finish_pair(session: Session, pair_id: str, worker: str, clips: dict[str, str | None], fps: int,
+                media_dir: str | Path | None = None, store: list[str] = ()) -> bool:  # fmt: skip
+    """Record the clips and mark the pair ready, if ``worker`` still holds its lease; the clip files named
+    in ``store`` go into the database in the same transaction (``app.store.clips``)."""
+    won = (
         session.exec(
             update(Pair)
             .where(Pair.id == pair_id, Pair.render_status == "rendering", Pair.render_worker == worker)
@@ -121,6 +125,9 @@ def finish_pair(session: Session, pair_id: str, worker: str, clips: dict[str, st
         ).rowcount
         == 1
     )
+    if won and store:
+        store_clips(session, Path(media_dir), list(store))
+    return won
 
 
 def fail_pair(session: Session, pair_id: str, worker: str, error: str, max_attempts: int) -> None:
@@ -172,7 +179,8 @@ def run_worker(
             except Exception:  # a bad payload or ffmpeg error fails this pair, not the worker
                 transact(engine, fail_pair, pair_id, cfg.worker_id, traceback.format_exc(), cfg.max_attempts)
                 continue
-            if transact(engine, finish_pair, pair_id, cfg.worker_id, clips, renderer.config.fps):
+            keep = [n for n in clips.values() if n] if clips_in_database(engine) else []
+            if transact(engine, finish_pair, pair_id, cfg.worker_id, clips, renderer.config.fps, media_dir, keep):
                 done += 1
     finally:
         renderer.close()

@@ -236,3 +236,14 @@ class LearnerLease(SQLModel, table=True):
     expires_at: datetime = Field(default_factory=utcnow)
     resumed_step: int | None = None  # env steps of the checkpoint it resumed from (0: a fresh learner)
     resumed_labels: int | None = None  # labels_used of that checkpoint
+
+
+class Clip(SQLModel, table=True):
+    """A rendered clip's bytes, for deployments whose web processes share no folder with the render
+    workers (a server database: ``app.store.clips``). With SQLite, clips are files only."""
+
+    __tablename__ = "clips"
+
+    name: str = Field(primary_key=True)  # the media file name the pair's *_clip fields carry
+    data: bytes = Field(sa_column=Column(LargeBinary, nullable=False))
+    created_at: datetime = Field(default_factory=utcnow)

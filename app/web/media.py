@@ -1,4 +1,5 @@
-"""Blueprint: rendered clips from the media folder, with Range support (RELIABILITY 9)."""
+"""Blueprint: rendered clips from the media folder, with Range support (RELIABILITY 9); a clip another
+host rendered is copied from the database first (``app.store.clips``)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import re
 from pathlib import Path
 
 from flask import Blueprint, abort, current_app, send_from_directory
+
+from app.store import clips, db
 
 bp = Blueprint("media", __name__)
 
@@ -32,7 +35,11 @@ def clip(name: str):
     """One clip; 404 for anything that is not a plain file the server put in the media folder."""
     media_dir = current_app.config["PREFLAB"].media_dir
     if media_path(media_dir, name) is None:
-        abort(404, "no such clip")
+        # Rendered on another host: copy it from the database into this host's folder, then serve it.
+        if not NAME_RE.match(name) or ".." in name or clips.fetch_to(db.session(), media_dir, name) is None:
+            abort(404, "no such clip")
+        if media_path(media_dir, name) is None:
+            abort(404, "no such clip")
     resp = send_from_directory(media_dir, name, conditional=True, max_age=3600)
     # Clips need a login: the browser may keep them, a shared cache must not (RELIABILITY 31).
     resp.cache_control.public = False

@@ -195,3 +195,45 @@ def test_processes_take_the_time_from_the_database_server(pg_url, tmp_path):
     engine.dispose()
     sqlite.dispose()
     app.extensions["preflab.engine"].dispose()
+
+
+def test_a_clip_rendered_on_one_host_is_served_by_another(pg_url, tmp_path, clip_files, auth_helpers, pair_inserter):
+    """Issue 13: render and web processes share only the database. The worker's finish stores the clips
+    with the pair's ready mark; a web process with an empty media folder serves them, ranges included."""
+    import shutil
+    from datetime import datetime, timezone
+
+    from sqlalchemy import update
+    from sqlmodel import Session
+
+    from app.render.worker import finish_pair
+    from app.store.models import Clip, Pair
+
+    login, _ = auth_helpers
+    render_media, web_media = tmp_path / "render-host", tmp_path / "web-host"
+    render_media.mkdir()
+    for p in clip_files:
+        shutil.copy(p, render_media / p.name)
+    web = create_app(Settings(instance_path=tmp_path / "web", secret_key="k", database_url=pg_url,
+                              media_dir=web_media))  # fmt: skip
+    engine = web.extensions["preflab.engine"]
+    (pid,) = pair_inserter(engine, 1, datetime.now(timezone.utc))
+    with Session(engine) as s:  # as a render worker's claim leaves it
+        s.exec(update(Pair).where(Pair.id == pid).values(render_status="rendering", render_worker="w",
+                                                          left_clip=None, right_clip=None))  # fmt: skip
+        s.commit()
+    names = {"left_clip": "a.mp4", "right_clip": "b.mp4"}
+    assert transact(engine, finish_pair, pid, "w", names, 30, render_media, ["a.mp4", "b.mp4"])
+    with Session(engine) as s:
+        assert s.get(Pair, pid).render_status == "ready" and s.get(Clip, "a.mp4").data == clip_files[0].read_bytes()
+    password = transact(engine, create_user, "ann", "annotator")
+    c = web.test_client()
+    assert login(c, type("A", (), {"name": "ann", "password": password})).status_code == 302
+    assert not (web_media / "a.mp4").exists()
+    with c.get("/media/a.mp4") as r:
+        assert r.status_code == 200 and r.data == clip_files[0].read_bytes()
+    with c.get("/media/b.mp4", headers={"Range": "bytes=0-99"}) as part:
+        assert part.status_code == 206 and part.data == clip_files[1].read_bytes()[:100]
+    assert (web_media / "a.mp4").exists()  # kept here from now on
+    assert c.get("/media/nope.mp4").status_code == 404
+    engine.dispose()
