@@ -23,6 +23,7 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
     """The app for ``settings`` (a ``Settings``, a dict of overrides, or None: from the environment)."""
     if not isinstance(settings, Settings):
         settings = Settings.from_env(**(settings or {}))
+    explicit_secret = bool(settings.secret_key)
     settings = settings.resolved()
     app = Flask(
         __name__,
@@ -46,11 +47,16 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
     from app.web import annotate, auth, media, research
 
     db.init_app(app, settings.database_url, settings.sqlite_busy_ms)
+    engine = app.extensions["preflab.engine"]
     if settings.clock is utcnow:  # not a test's clock: on a server database, the server's time
         from app.store.engine import database_clock
 
-        settings = replace(settings, clock=database_clock(app.extensions["preflab.engine"], utcnow))
-        app.config["PREFLAB"] = settings
+        settings = replace(settings, clock=database_clock(engine, utcnow))
+    if not explicit_secret and engine.dialect.name != "sqlite":  # web processes on several hosts
+        from app.store.shared import shared_secret
+
+        settings = replace(settings, secret_key=shared_secret(engine))
+    app.config.update(PREFLAB=settings, SECRET_KEY=settings.secret_key)
 
     @app.before_request
     def _body_caps():

@@ -247,3 +247,14 @@ class Clip(SQLModel, table=True):
     name: str = Field(primary_key=True)  # the media file name the pair's *_clip fields carry
     data: bytes = Field(sa_column=Column(LargeBinary, nullable=False))
     created_at: datetime = Field(default_factory=utcnow)
+
+
+class SharedSecret(SQLModel, table=True):
+    """The session-signing and side-drawing key of a deployment on a server database: every web process
+    on every host must use the same one (``app.store.shared``)."""
+
+    __tablename__ = "shared_secrets"
+
+    name: str = Field(primary_key=True)
+    value: str
+    created_at: datetime = Field(default_factory=utcnow)

@@ -237,3 +237,43 @@ def test_a_clip_rendered_on_one_host_is_served_by_another(pg_url, tmp_path, clip
     assert (web_media / "a.mp4").exists()  # kept here from now on
     assert c.get("/media/nope.mp4").status_code == 404
     engine.dispose()
+
+
+def test_web_processes_on_two_hosts_share_sessions_and_side_draws(pg_url, tmp_path, auth_helpers):
+    """Issue 13: two web apps with their own instance folders (two hosts) and one database: a login on
+    one is a login on the other, and a pair is shown with the same sides by both (RELIABILITY 29)."""
+    import threading
+
+    from app.store.queries import shown_swapped
+    from app.store.shared import shared_secret
+
+    login, _ = auth_helpers
+    a = create_app(Settings(instance_path=tmp_path / "host-a", database_url=pg_url))
+    b = create_app(Settings(instance_path=tmp_path / "host-b", database_url=pg_url))
+    key = a.config["PREFLAB"].secret_key
+    assert key == b.config["PREFLAB"].secret_key == a.config["SECRET_KEY"] == b.config["SECRET_KEY"]
+    assert key != (tmp_path / "host-a" / "secret_key").read_text().strip()  # not the per-host file
+    assert [shown_swapped(key, 7, f"p{i}") for i in range(20)] == \
+        [shown_swapped(b.config["PREFLAB"].secret_key, 7, f"p{i}") for i in range(20)]
+    engine = a.extensions["preflab.engine"]
+    password = transact(engine, create_user, "ann", "annotator")
+    ca = a.test_client()
+    assert login(ca, type("A", (), {"name": "ann", "password": password})).status_code == 302
+    cookie = ca.get_cookie("preflab_session")
+    cb = b.test_client()
+    cb.set_cookie("preflab_session", cookie.value)
+    assert cb.get("/api/me/progress").status_code == 200  # signed on host A, accepted on host B
+    got, barrier = [], threading.Barrier(6)
+
+    def start():
+        barrier.wait()
+        got.append(shared_secret(engine))
+
+    threads = [threading.Thread(target=start) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert set(got) == {key}
+    for app in (a, b):
+        app.extensions["preflab.engine"].dispose()
