@@ -104,13 +104,16 @@ def build_config(env: str, method: str, overrides: tuple[str, ...]):
     help="Render worker processes; one renders a Meta-World pair in ~2.1 s here, just slower than 2 s a label.",
 )
 @click.option("--undo-seconds", default=20, show_default=True, help="Undo window; labels are used after it.")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64),
+              help="Web processes; more than 1 runs them under gunicorn (pre-fork).")
 @click.option(
     "--role", type=click.Choice(ROLES), default="all", show_default=True,
     help="all: everything here; web: the web server only; render: render workers only; learner: learners "
          "only. Roles share nothing but --db (clips: see docs).",
 )  # fmt: skip
 def serve_command(
-    env, method, teacher, db_url, media_dir, host, port, overrides, threads, render_workers, undo_seconds, role
+    env, method, teacher, db_url, media_dir, host, port, overrides, threads, render_workers, undo_seconds, workers,
+    role,
 ) -> None:
     """Run PrefLab: web server, render worker(s) and the learner, until Ctrl-C / SIGTERM (``--role``: a part)."""
     from waitress import create_server
@@ -130,6 +133,12 @@ def serve_command(
         run, reused = transact(engine, ensure_run, env, method, teacher, cfg.loop.budget, config)
         if reused and json.loads(run.config_json or "{}") != config:
             click.echo(f"note: run {run.id} keeps the config it was created with: {run.config_json}")
+    if password:
+        click.echo(f"first researcher: {FIRST_RESEARCHER}  one-time password: {password}")
+    if role == "all":
+        click.echo(f"run {run.id} ({run.env}, {run.method}, teacher {run.teacher}){' resumed' if reused else ''}")
+    if role in ("all", "web") and workers > 1:
+        return _serve_prefork(settings, engine, role, host, port, workers, threads, render_workers, undo_seconds)
     server = web = sup = None
     if role in ("all", "web"):
         server = create_server(app, host=host, port=port, threads=threads, clear_untrusted_proxy_headers=True)
@@ -151,10 +160,6 @@ def serve_command(
         sup.start()
     if web is not None:
         web.start()
-    if password:
-        click.echo(f"first researcher: {FIRST_RESEARCHER}  one-time password: {password}")
-    if role == "all":
-        click.echo(f"run {run.id} ({run.env}, {run.method}, teacher {run.teacher}){' resumed' if reused else ''}")
     if server is not None:
         url = f"http://{host}:{server.effective_port}/"
         click.echo(f"PrefLab serving on {url}  (pid {os.getpid()}; role {role}; Ctrl-C to stop)", color=False)
@@ -171,6 +176,35 @@ def serve_command(
         if server is not None:
             server.close()
         engine.dispose()
+        click.echo("stopped", err=True)
+
+
+
+def _serve_prefork(settings, engine, role, host, port, workers, threads, render_workers, undo_seconds) -> None:
+    """The web part under gunicorn (its master in this process, ``workers`` forked web processes); with
+    ``--role all`` the supervisor's children too. gunicorn handles SIGTERM / SIGINT."""
+    from app import create_app
+    from app.runtime.prefork import run_gunicorn
+    from app.runtime.supervisor import Supervisor
+
+    engine.dispose()  # nothing of this process's pool may cross the fork
+    sup = None
+    if role == "all":
+        sup = Supervisor(settings.database_url, settings.instance_path, settings.media_dir,
+                         render_workers=render_workers, undo_seconds=undo_seconds,
+                         log=lambda m: click.echo(m, err=True))  # fmt: skip
+        sup.start()
+
+    def ready(url: str) -> None:
+        click.echo(f"PrefLab serving on {url}  (pid {os.getpid()}; role {role}; {workers} web processes)",
+                   color=False)  # fmt: skip
+
+    try:
+        run_gunicorn(lambda: create_app(settings), host, port, workers, threads, ready)
+    finally:
+        if sup is not None:
+            click.echo("stopping: learners checkpoint, render workers finish their clip ...", err=True)
+            sup.stop()
         click.echo("stopped", err=True)
 
 

@@ -212,3 +212,23 @@ def test_serve_role_web_runs_the_web_server_only(tmp_path):
     con = sqlite3.connect(tmp_path / "instance" / "preflab.sqlite")
     assert con.execute("SELECT COUNT(*) FROM runs").fetchone() == (0,)
     con.close()
+
+
+def test_serve_with_several_web_workers_shares_sessions_across_them(tmp_path):
+    """``preflab serve --role web --workers 2``: gunicorn forks two web processes; a login made through
+    one is honoured by whichever answers next (one secret, one database), and SIGTERM stops them all."""
+    from app.bench.serve import Client, ServeProcess
+
+    srv = ServeProcess(tmp_path / "instance", ["--role", "web", "--workers", "2"]).start()
+    try:
+        workers = wait_for(lambda: len(srv.children()) == 2 and srv.children(), timeout=60, what="2 workers")
+        import requests
+
+        researcher = Client(srv.url).login("researcher", srv.password)
+        cookies = researcher.http.cookies.get_dict()
+        # A new connection each time, so either worker may accept it: the session holds on both.
+        answered = [requests.get(srv.url + "/api/runs", cookies=cookies, timeout=10).status_code for _ in range(30)]
+        assert answered == [200] * 30 and len(workers) == 2
+    finally:
+        assert srv.stop() == 0
+    assert not srv.children()
