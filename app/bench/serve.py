@@ -47,6 +47,7 @@ class ServeProcess:
     instance: Path
     args: list[str] = field(default_factory=list)
     url: str = ""
+    ready: bool = False  # a role without a web server has started
     password: str | None = None
     lines: list[str] = field(default_factory=list)
 
@@ -67,7 +68,7 @@ class ServeProcess:
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         end = time.monotonic() + timeout
-        while not self.url:
+        while not (self.url or self.ready):  # a web role prints its URL, the others a "role" line
             if self.proc.poll() is not None or time.monotonic() > end:
                 raise RuntimeError("preflab serve did not start:\n" + "\n".join(self.lines))
             time.sleep(0.1)
@@ -80,6 +81,8 @@ class ServeProcess:
                 self.password = m.group(1)
             if m := re.search(r"serving on (http://\S+?)/?\s", line):
                 self.url = m.group(1)
+            if line.startswith("PrefLab role "):
+                self.ready = True
 
     def children(self) -> list[int]:
         """Pids of this process's live children (learners, render workers)."""

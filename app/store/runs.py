@@ -125,7 +125,9 @@ def set_labeling(s: Session, run_id: str, now: datetime, instruction: object = _
     for key, value in gold.items():
         setattr(run, key, GOLD_SETTINGS[key][0](value))
     if run.gold_pass > run.gold_first:
-        raise QueueError(400, "gold_pass cannot exceed gold_first")
+        if "gold_pass" in gold:
+            raise QueueError(400, "gold_pass cannot exceed gold_first")
+        run.gold_pass = run.gold_first  # fewer check pairs, and the pass mark was not given: all of them
     if instruction is not _UNSET:
         run.instruction = (instruction or "").strip() or None  # type: ignore[union-attr]
     if watch_first is not _UNSET:

@@ -137,6 +137,8 @@ def test_researcher_marks_gold_and_gold_settings_are_checked(app, client_as, add
     with Session(engine_of(app)) as s:
         run = s.get(Run, "run1")
         assert (run.gold_first, run.gold_pass, run.gold_rate) == (1, 1, 0.05)  # nothing changed
+    off = send(researcher, "/api/runs/run1/labeling", {"gold_first": 0}, method="put")
+    assert off.status_code == 200 and (off.json["gold_first"], off.json["gold_pass"]) == (0, 0)  # pass follows
 
 
 def test_30_an_excluded_annotator_is_flagged_reopened_and_stopped(app, client_as, add_pairs, send, rows):
