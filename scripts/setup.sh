@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs PrefLab into ./.venv on a fresh Debian/Ubuntu machine: the system libraries MuJoCo needs
-# for off-screen rendering (Mesa EGL, OSMesa), ffmpeg, and with --test the Chromium the UI tests drive.
+# for off-screen rendering (Mesa EGL, OSMesa), ffmpeg, and with --test the Chromium the UI tests drive,
+# the PostgreSQL the multi-host tests start, and Ray for the runner test.
 # Usage: bash scripts/setup.sh [--test]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -9,7 +10,7 @@ pkgs=(libegl1 libgl1 libgl1-mesa-dri libegl-mesa0 libosmesa6 ffmpeg)
 extras=""
 if [[ "${1:-}" == "--test" ]]; then
   pkgs+=(chromium fonts-liberation postgresql)
-  extras="[test]"
+  extras="[test,ray]"  # CI runs one small sweep on a real local Ray
 fi
 
 missing=()

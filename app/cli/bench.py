@@ -8,7 +8,7 @@ import sys
 import click
 
 from app.bench.render import render_command
-from app.cli.bench_reward import reward_command
+from app.cli.bench_reward import _check_ray, reward_command
 from learner.envs import ENV_NAMES
 
 
@@ -35,9 +35,12 @@ def bench_group() -> None:
 @click.option("--preset", "preset_name", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override any config field.")
 @click.option("--jobs", type=click.IntRange(min=0), default=0, help="Parallel runs (0: one per core).")
+@click.option("--ray", "ray_address", is_flag=False, flag_value="local", default=None, metavar="[ADDRESS]",
+              help="Run each (method, seed) as a Ray task: alone, a local Ray; 'auto' or HOST:PORT joins a cluster.")
 @click.option("--update-bench/--no-update-bench", default=False,
               help="Also time one SAC update at cpu and paper sizes, ours vs Stable-Baselines3.")
-def loop_command(env, method, steps, budget, seeds, out, preset_name, overrides, jobs, update_bench) -> None:
+def loop_command(env, method, steps, budget, seeds, out, preset_name, overrides, jobs, ray_address,
+                 update_bench) -> None:  # fmt: skip
     """Run PEBBLE (or another method) in oracle mode for each seed; write metrics, summary and curves."""
     from learner.bench.loop import bench_loop
     from learner.config import apply_overrides, preset
@@ -51,7 +54,17 @@ def loop_command(env, method, steps, budget, seeds, out, preset_name, overrides,
         apply_overrides(preset(preset_name, env), list(overrides))  # fail before any work starts
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--set") from None
-    summary = bench_loop(env, methods, steps, budget, _int_list(seeds), out, preset_name, list(overrides), jobs)
+    _check_ray(ray_address)
+    runner = None
+    if ray_address is not None:
+        from learner.bench.runner import make_runner
+
+        runner = make_runner(0, ray_address)
+    try:
+        summary = bench_loop(env, methods, steps, budget, _int_list(seeds), out, preset_name, list(overrides), jobs,
+                             runner=runner)  # fmt: skip
+    except RuntimeError as exc:
+        raise click.ClickException(str(exc)) from None
     if update_bench:
         from learner.bench.update import bench_update
 

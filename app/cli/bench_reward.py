@@ -21,6 +21,16 @@ def _int_list(value: str, name: str) -> list[int]:
     return out
 
 
+def _check_ray(address: str | None) -> None:
+    """Fail before any work when ``--ray`` is asked for and Ray is not installed."""
+    if address is None:
+        return
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        raise click.UsageError("--ray needs Ray, an optional extra: pip install -e '.[ray]'")
+
+
 def _apply_sets(cfg, overrides):
     """``KEY=VALUE`` onto the bench config, its RewardConfig (``reward_*``) or its SemiConfig (``semi_*``, ...)."""
     import typing
@@ -60,6 +70,8 @@ def _apply_sets(cfg, overrides):
               help="Pool cache folder (default ~/.cache/preflab/pools).")
 @click.option("--jobs", type=click.IntRange(min=0), default=0, show_default=True,
               help="Worker processes, one torch thread each (0: one per core; 1: in this process).")
+@click.option("--ray", "ray_address", is_flag=False, flag_value="local", default=None, metavar="[ADDRESS]",
+              help="Run each fit as a Ray task: alone, a local Ray; 'auto' or HOST:PORT joins a cluster.")
 @click.option("--preset", "size", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True,
               help="Reward nets: cpu (3 × 64×2, batch 64, μ 1) or paper (3 × 256×3, batch 128, μ 4).")
 @click.option("--validation", is_flag=True,
@@ -72,8 +84,8 @@ def _apply_sets(cfg, overrides):
 @click.option("--only", default="", help="With --tier: comma-separated run names to do (default all).")
 @click.option("--report-only", is_flag=True,
               help="Fit nothing: write the tables from the fits already journaled in --out (a stopped sweep so far).")
-def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, cache_dir, jobs, size, validation,
-                   time_costs, overrides, tier, only, report_only) -> None:
+def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, cache_dir, jobs, ray_address, size,
+                   validation, time_costs, overrides, tier, only, report_only) -> None:
     """Train every method at every label budget and seed; write results.csv, table.md, accuracy.png."""
     from dataclasses import replace
 
@@ -83,10 +95,11 @@ def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, 
     from learner.semi import METHODS
     from learner.teachers import make_teacher
 
+    _check_ray(ray_address)
     if tier is not None:
         from learner.bench.tiers import run_tier
 
-        done = run_tier(tier, out, make_runner(jobs), cache_dir, tuple(n for n in only.split(",") if n),
+        done = run_tier(tier, out, make_runner(jobs, ray_address), cache_dir, tuple(n for n in only.split(",") if n),
                         report_only=report_only)  # fmt: skip
         for r in done:
             click.echo(f"{r['name']}: {r['fits']} fits in {r['wall_s']:.0f} s -> {out}/{r['name']}/")
@@ -111,7 +124,7 @@ def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, 
     cfg = _apply_sets(cfg, overrides)
     try:
         rows = run_benchmark(env, budgets, names, _int_list(seeds, "--seeds"), out, cfg, pool_file=pool_file,
-                             teacher=teacher, cache_dir=cache_dir, runner=make_runner(jobs),
+                             teacher=teacher, cache_dir=cache_dir, runner=make_runner(jobs, ray_address),
                              report_only=report_only)  # fmt: skip
     except PairFileError as exc:
         raise click.ClickException(str(exc)) from None

@@ -11,12 +11,15 @@ import json
 import multiprocessing as mp
 import os
 import time
+from collections.abc import Hashable, Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from learner.bench.plots import plot_curves
+from learner.bench.runner import Runner
 from learner.config import RunConfig, apply_overrides, preset
 from learner.envs import ENVS
 
@@ -38,32 +41,71 @@ def _init_worker(counter) -> None:
     _progress = counter
 
 
-def _worker(cfg: RunConfig, part: str) -> dict:
+def _worker(cfg: RunConfig) -> dict:
+    """One run; its metrics come back in the result (a Ray task's host shares no folder with ours)."""
+    import tempfile
+
     # Imported in the child so that each process sets up torch threads and GL on its own.
     from learner.loop import Learner
     from learner.metrics import JsonlSink
 
-    sink = JsonlSink(part, method=cfg.loop.method, seed=cfg.loop.seed)
-    learner = Learner(cfg, sink=sink)
-    t0 = time.perf_counter()
-    done = 0
+    with tempfile.TemporaryDirectory(prefix="preflab-loop-") as tmp:
+        part = Path(tmp) / "metrics.jsonl"
+        sink = JsonlSink(str(part), method=cfg.loop.method, seed=cfg.loop.seed)
+        learner = Learner(cfg, sink=sink)
+        t0 = time.perf_counter()
+        done = 0
 
-    def tick(n: int) -> None:
-        nonlocal done
-        done += n
-        if done % 100 == 0 and _progress is not None:
-            with _progress.get_lock():
-                _progress.value += 100
+        def tick(n: int) -> None:
+            nonlocal done
+            done += n
+            if done % 100 == 0 and _progress is not None:
+                with _progress.get_lock():
+                    _progress.value += 100
 
-    learner.run(progress=tick)
-    wall = time.perf_counter() - t0
-    sink.close()
+        learner.run(progress=tick)
+        wall = time.perf_counter() - t0
+        sink.close()
+        records = [json.loads(line) for line in part.read_text().splitlines()]
     acc = learner.last_accuracy
     return {
         "method": cfg.loop.method, "seed": cfg.loop.seed, "steps": learner.step_count,
         "wall_s": wall, "steps_per_s": learner.step_count / wall, "labels_used": learner.labels_used,
         "reward_accuracy": None if acc != acc else acc, "timings_s": learner.timings,  # NaN is not JSON
+        "records": records,
     }
+
+
+def _run_local(tasks: list, jobs: int, total_steps: int, show_progress: bool) -> Iterator[tuple[Hashable, Any]]:
+    """The runs in a local pool of ``jobs`` processes, with a progress bar over env steps."""
+    from tqdm import tqdm
+
+    ctx = mp.get_context("spawn")
+    counter = ctx.Value("q", 0)
+    bar = tqdm(total=total_steps, unit="step", disable=not show_progress, mininterval=2.0)
+    with ctx.Pool(jobs, initializer=_init_worker, initargs=(counter,)) as pool, bar:
+        pending = {key: pool.apply_async(fn, args) for key, fn, args in tasks}
+        while pending:
+            time.sleep(0.5)
+            bar.n = counter.value
+            bar.refresh()
+            for key in [k for k, r in pending.items() if r.ready()]:
+                try:
+                    yield key, pending.pop(key).get()
+                except Exception as exc:  # noqa: BLE001 - reported with the run's (method, seed)
+                    yield key, exc
+        bar.n = total_steps
+        bar.refresh()
+
+
+def _run_on(runner: Runner, tasks: list, show_progress: bool) -> Iterator[tuple[Hashable, Any]]:
+    """The runs through ``runner`` (Ray), with a progress bar over finished runs."""
+    from tqdm import tqdm
+
+    with tqdm(total=len(tasks), unit="run", disable=not show_progress) as bar:
+        for key, result in runner.run(tasks):
+            bar.update(1)
+            yield key, result
 
 
 def _summarise(records: list[dict], runs: list[dict]) -> dict:
@@ -104,37 +146,33 @@ def _summarise(records: list[dict], runs: list[dict]) -> dict:
 
 def bench_loop(env: str, methods: list[str], steps: int, budget: int | None, seeds: list[int], out: str | Path,
                preset_name: str = "cpu", overrides: list[str] | None = None, jobs: int = 0,
-               show_progress: bool = True) -> dict:
-    """Run every (method, seed) and write metrics.jsonl, summary.json and curves.png into ``out``."""
-    from tqdm import tqdm
-
+               show_progress: bool = True, runner: Runner | None = None) -> dict:
+    """Run every (method, seed) and write metrics.jsonl, summary.json and curves.png into ``out``:
+    in a local pool of ``jobs`` processes, or through ``runner`` (Ray). Runs that fail are named in
+    the RuntimeError raised after the files are written from the runs that finished."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = [(m, s) for s in seeds for m in methods]
     jobs = jobs or min(len(runs), os.cpu_count() or 1)
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    threads = max(1, (os.cpu_count() or 1) // jobs) if runner is None else getattr(runner, "threads", 1)
     configs = [make_config(env, m, s, steps, budget, preset_name, overrides or [], threads) for m, s in runs]
-    parts = [out / f".part-{m}-{s}.jsonl" for m, s in runs]
-    for p in parts:
-        p.unlink(missing_ok=True)
-    ctx = mp.get_context("spawn")
-    counter = ctx.Value("q", 0)
-    bar = tqdm(total=steps * len(runs), unit="step", disable=not show_progress, mininterval=2.0)
-    with ctx.Pool(jobs, initializer=_init_worker, initargs=(counter,)) as pool, bar:
-        pending = [pool.apply_async(_worker, (c, str(p))) for c, p in zip(configs, parts)]
-        while not all(r.ready() for r in pending):
-            time.sleep(0.5)
-            bar.n = counter.value
-            bar.refresh()
-        results = [r.get() for r in pending]
-        bar.n = steps * len(runs)
-        bar.refresh()
-    records = [json.loads(line) for p in parts for line in p.read_text().splitlines()]
+    tasks = [((c.loop.method, c.loop.seed), _worker, (c,)) for c in configs]
+    stream = (_run_local(tasks, jobs, steps * len(runs), show_progress) if runner is None
+              else _run_on(runner, tasks, show_progress))  # fmt: skip
+    finished: dict[Hashable, dict] = {}
+    failures: list[str] = []
+    for (m, s), result in stream:
+        if isinstance(result, Exception):
+            failures.append(f"{m} seed {s}: {type(result).__name__}: {result}")
+        else:
+            finished[(m, s)] = result
+    # Records and runs in the order asked for, whatever order they finished in: the same sweep gives
+    # the same files on any runner.
+    results = [finished[r] for r in runs if r in finished]
+    records = [rec for res in results for rec in res.pop("records")]
     tmp = out / "metrics.jsonl.tmp"
     tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
     os.replace(tmp, out / "metrics.jsonl")
-    for p in parts:
-        p.unlink()
     summary = {"env": env, "preset": preset_name, "steps": steps, "seeds": seeds, "jobs": jobs,
                "threads_per_job": threads, "config": configs[0].as_dict(), **_summarise(records, results)}
     tmp = out / "summary.json.tmp"
@@ -142,4 +180,7 @@ def bench_loop(env: str, methods: list[str], steps: int, budget: int | None, see
     os.replace(tmp, out / "summary.json")
     key = "success" if ENVS[env].family == "metaworld" else "episode_return"
     plot_curves(records, out / "curves.png", title=f"{env} ({preset_name} preset)", key=key)
+    if failures:
+        raise RuntimeError(f"{len(failures)} of {len(runs)} runs failed (the rest are in {out}): "
+                           + "; ".join(failures))  # fmt: skip
     return summary

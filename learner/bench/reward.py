@@ -29,6 +29,7 @@ from learner.bench.pairs_jsonl import read_pairs
 from learner.bench.pool import PoolConfig, default_config, get_pool
 from learner.bench.runner import Runner, make_runner
 from learner.bench.split import Split, file_split, pool_split
+from learner.bench.task import Shared
 from learner.config import (
     CPU_REWARD_NETS,
     CPU_SEMI_MU,
@@ -101,8 +102,14 @@ class Source(NamedTuple):
     file: str | None
 
 
+#: Data a remote runner shipped with the task (``Shared``), by source: used instead of reading the source.
+_SHIPPED: dict[Source, object] = {}
+
+
 @lru_cache(maxsize=2)
 def _load(source: Source):
+    if source in _SHIPPED:
+        return _SHIPPED[source]
     if source.file is not None:
         return read_pairs(source.file)
     pool, _ = get_pool(source.env, source.pool_seed, source.pool or default_config(source.env), source.cache_dir)
@@ -189,8 +196,13 @@ def _pebble_curve(model: RewardEnsemble, split: Split, y: np.ndarray, y_test: np
 ROW_METRICS = ("accuracy", "trap_accuracy", "random_accuracy", "spearman", "test_pairs", "test_traps")
 
 
-def fit_task(source: Source, method: str, n: int, seed: int, cfg: BenchConfig, teacher: str) -> dict:
-    """One fit: ``method`` at ``n`` labels and ``seed``; returns its results row (and pebble's curve)."""
+def fit_task(source: Source, method: str, n: int, seed: int, cfg: BenchConfig, teacher: str,
+             data: object = None) -> dict:  # fmt: skip
+    """One fit: ``method`` at ``n`` labels and ``seed``; returns its results row (and pebble's curve).
+    ``data``: the source's pool or pairs, shipped by a runner whose hosts may not have the source's files."""
+    if data is not None and source not in _SHIPPED:
+        _SHIPPED.clear()  # one sweep's data per worker process at a time
+        _SHIPPED[source] = data
     torch.manual_seed(seed)
     n_unl = unlabeled_ratio_for(n, cfg.semi) * n
     split = _split(source, n, n_unl, seed, cfg)
@@ -244,7 +256,8 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if pool_file is not None:
-        pairs, _, file_env = read_pairs(pool_file)  # validates every line before any fit
+        loaded = read_pairs(pool_file)  # validates every line before any fit
+        pairs, _, file_env = loaded
         env = env or file_env
         data: tuple[list | None, str | Path | None] = (None, pool_file)
         about = f"file {pool_file} ({len(pairs)} pairs, margin {cfg.margin})"
@@ -260,17 +273,20 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
                  f"{len(pool.trap_pairs)} twins)")  # fmt: skip
         source = Source(env, cfg.pool_seed, pool_cfg, None if cache_dir is None else str(cache_dir), None)
         data = ([pool.obs, pool.actions, pool.rewards, pool.group, pool.trap_pairs], None)
+        loaded = pool
     cfg = family_config(env, cfg)
     log = FitLog(out, fingerprint(*data, {"config": asdict(cfg), "teacher": teacher}))
     # Budget-major, then seed: consecutive tasks share a split (each worker caches the last one).
     keys = [(n, s, m) for n in labels for s in seeds for m in methods]
     # Fits in the journal (an earlier, stopped run of this command) are not run again.
-    tasks = [((n, s, m), fit_task, (source, m, n, s, cfg, teacher)) for n, s, m in keys
+    runner = runner or make_runner(0)
+    # A runner on other hosts (Ray) gets the pool itself, once, instead of a path on this one.
+    shipped = (Shared(loaded),) if getattr(runner, "ships_data", False) else ()
+    tasks = [((n, s, m), fit_task, (source, m, n, s, cfg, teacher, *shipped)) for n, s, m in keys
              if (n, s, m) not in log.done and not report_only]  # fmt: skip
     rows = [log.done[k]["row"] for k in keys if k in log.done]
     curve = [c for k in keys if k in log.done for c in log.done[k]["curve"]]
     failures: list[str] = []
-    runner = runner or make_runner(0)
     with tqdm(total=len(keys), initial=len(keys) - len(tasks), desc="fits", unit="fit",
               disable=not show_progress) as bar:  # fmt: skip
         for (n, s, m), result in runner.run(tasks):

@@ -4,7 +4,8 @@ A task is a picklable callable and its arguments; ``Runner.run`` yields ``(key, 
 finish, with an ``Exception`` as the result of a task that failed (the sweep goes on and the caller
 writes what finished). Each worker process uses one torch thread: on a 2-core machine two workers
 with one thread each beat one worker with two (intra-op threads spin when the cores are shared).
-Another engine (a cluster) goes behind the same ``run`` without touching the tasks.
+Another engine goes behind the same ``run`` without touching the tasks: ``ray_runner.RayRunner``
+(``--ray``) runs them on a Ray cluster.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from collections.abc import Callable, Hashable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any, Protocol
 
-Task = tuple[Hashable, Callable[..., Any], tuple]
+from learner.bench.task import Task, unwrap
 
 
 class Runner(Protocol):
@@ -32,7 +33,7 @@ def _init_worker(threads: int) -> None:
 
 
 def _call(fn: Callable[..., Any], args: tuple) -> Any:
-    return fn(*args)
+    return fn(*unwrap(args))
 
 
 class Serial:
@@ -45,7 +46,7 @@ class Serial:
         _init_worker(self.threads)
         for key, fn, args in tasks:
             try:
-                yield key, fn(*args)
+                yield key, fn(*unwrap(args))
             except Exception as exc:  # noqa: BLE001 - the caller reports it with the task's key
                 yield key, exc
 
@@ -85,6 +86,11 @@ class LocalPool:
                     submit_one()
 
 
-def make_runner(jobs: int) -> Runner:
-    """``Serial`` for one job, else a ``LocalPool`` of ``jobs`` processes (0: one per core)."""
+def make_runner(jobs: int, ray: str | None = None) -> Runner:
+    """``Serial`` for one job, else a ``LocalPool`` of ``jobs`` processes (0: one per core); with ``ray``
+    ("local", "auto" or an address) a ``RayRunner`` instead."""
+    if ray is not None:
+        from learner.bench.ray_runner import RayRunner
+
+        return RayRunner(None if ray == "local" else ray)
     return Serial() if jobs == 1 else LocalPool(jobs or None)
