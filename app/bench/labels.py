@@ -5,20 +5,25 @@ temp SQLite file, lets each simulated annotator loop next-pair → label, and wr
 with p50/p95 latency of both calls and whether any label was lost (201 without a row) or doubled.
 Saturating by default (each annotator asks again at once); ``--pace S`` has each one answer every S
 seconds (starts spread over the first S), the load of real people.
+
+``--db URL`` (any SQLAlchemy URL; ``--db pg`` starts a throwaway PostgreSQL, ``app.bench.pg``) and
+``--workers N`` run the server as its own process, ``preflab serve --role web --workers N`` (gunicorn
+for N > 1), with the annotators in ``--client-procs`` processes (``app.bench.load_client``): the
+multi-host setup of docs/deploy.md on one machine.
 """
 
 from __future__ import annotations
 
 import argparse
-import http.cookiejar
 import json
-import re
+import os
+import signal
 import statistics
+import subprocess
+import sys
 import tempfile
 import threading
-import time
-import urllib.error
-import urllib.request
+from contextlib import ExitStack, contextmanager
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
@@ -26,8 +31,11 @@ from sqlalchemy import func, select
 from sqlmodel import Session
 
 from app import create_app
+from app.bench.load_client import drive, processes
 from app.config import Settings
 from app.store import db
+from app.store.engine import make_engine
+from app.store.migrations import migrate
 from app.store.models import Label, Pair, Run
 from app.store.payload import encode_payload
 from app.store.users import create_user
@@ -69,84 +77,93 @@ def _seed(engine, n_pairs: int, gold: bool = False) -> None:
                 )
             )
         s.commit()
+    if engine.dialect.name == "postgresql":
+        # The planner needs the new rows' statistics (without them the queue query sorts every ready
+        # pair: 120 ms); autovacuum gathers them within a minute of a bulk insert, a benchmark cannot wait.
+        with engine.connect() as conn:
+            conn.exec_driver_sql("ANALYZE")
+            conn.commit()
 
 
-def _annotator(base: str, name: str, password: str, until: float, out: dict, pace: float = 0.0,
-               offset: float = 0.0) -> None:  # fmt: skip
-    opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(http.cookiejar.CookieJar()))
-    token = re.search(
-        r'name="csrf_token" value="([^"]+)"', opener.open(base + "/login").read().decode()
-    ).group(1)
-    opener.open(
-        urllib.request.Request(
-            base + "/login", data=f"username={name}&password={password}&csrf_token={token}".encode()
-        )
-    )
-    token = re.search(r'name="csrf-token" content="([^"]+)"', opener.open(base + "/").read().decode()).group(
-        1
-    )
-    due = time.time() + offset
-    while time.time() < until:
-        if pace:
-            time.sleep(max(0.0, due - time.time()))
-            due += pace
-        t0 = time.perf_counter()
-        resp = opener.open(base + "/api/pairs/next")
-        out["next"].append(time.perf_counter() - t0)
-        if resp.status == 204:
-            break
-        pid = json.load(resp)["pair_id"]
-        req = urllib.request.Request(
-            base + f"/api/pairs/{pid}/label",
-            data=b'{"choice":"left"}',
-            method="POST",
-            headers={"Content-Type": "application/json", "X-CSRFToken": token},
-        )
-        t0 = time.perf_counter()
-        try:
-            code = opener.open(req).status
-        except urllib.error.HTTPError as exc:
-            code = exc.code
-        out["label"].append(time.perf_counter() - t0)
-        out["codes"].append(code)
-
-
-def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold: bool = False) -> dict:
-    """Run the load check and return (and write) its summary (``pace`` > 0: one label per ``pace`` s each;
-    ``gold``: with qualification and gold pairs, see ``_seed``)."""
+@contextmanager
+def _in_process(app, threads: int):
+    """``app`` under waitress in this process (the first release's setup: a temp SQLite file)."""
     from waitress import create_server
 
-    inst = Path(tempfile.mkdtemp(prefix="preflab-load-"))
-    app = create_app(Settings(instance_path=inst, secret_key="load"))
-    engine = app.extensions["preflab.engine"]
-    _seed(engine, 200_000 if seconds > 30 and not pace else 50_000, gold)
-    passwords = {f"a{i}": db.transact(engine, create_user, f"a{i}", "annotator") for i in range(annotators)}
-    srv = create_server(app, host="127.0.0.1", port=0, threads=8)
+    srv = create_server(app, host="127.0.0.1", port=0, threads=threads)
     threading.Thread(target=srv.run, daemon=True).start()
-    base = f"http://127.0.0.1:{srv.effective_port}"
-    out: dict[str, list] = {"next": [], "label": [], "codes": []}
-    until = time.time() + seconds
-    threads = [
-        threading.Thread(target=_annotator, args=(base, n, p, until, out, pace, pace * i / annotators))
-        for i, (n, p) in enumerate(passwords.items())
-    ]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    srv.close()
-    with Session(engine) as s:
-        rows = s.exec(select(func.count()).select_from(Label)).scalar_one()
-        doubled = s.exec(  # gold pairs are answered by everyone: only ordinary pairs can be doubled
-            select(func.count()).select_from(
-                select(Label.pair_id).join(Pair, Pair.id == Label.pair_id).where(Pair.gold_answer.is_(None))
-                .group_by(Label.pair_id).having(func.count() > 1).subquery()
-            )
-        ).scalar_one()
-        gold_answers = s.exec(
-            select(func.count()).select_from(Label).join(Pair, Pair.id == Label.pair_id)
-            .where(Pair.gold_answer.is_not(None))
-        ).scalar_one()  # fmt: skip
+    try:
+        yield f"http://127.0.0.1:{srv.effective_port}", os.getpid()
+    finally:
+        srv.close()
+
+
+@contextmanager
+def _served(inst: Path, url: str, workers: int, threads: int):
+    """``preflab serve --role web --workers N`` in its own process, on ``url``; yields its base URL."""
+    cmd = [sys.executable, "-c", "from app.cli import main; main()", "serve", "--role", "web", "--db", url,
+           "--port", "0", "--workers", str(workers), "--threads", str(threads), "--media", str(inst / "media")]
+    env = {k: v for k, v in os.environ.items() if k not in ("DATABASE_URL", "SECRET_KEY")}
+    proc = subprocess.Popen(cmd, cwd=inst, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("PrefLab serving on "):
+                base = line.split()[3].rstrip("/")
+                break
+        else:
+            raise RuntimeError("the server did not start:\n" + "".join(lines))
+        threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
+        yield base, proc.pid
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold: bool = False,
+        db_url: str | None = None, workers: int = 1, client_procs: int = 1, threads: int = 8) -> dict:  # fmt: skip
+    """Run the load check and return (and write) its summary (``pace`` > 0: one label per ``pace`` s each;
+    ``gold``: with qualification and gold pairs, see ``_seed``; ``db_url`` or ``workers`` > 1: the server
+    in its own process on that database, ``pg`` a throwaway PostgreSQL)."""
+    inst = Path(tempfile.mkdtemp(prefix="preflab-load-"))
+    separate = db_url is not None or workers > 1
+    with ExitStack() as stack:
+        if db_url == "pg":
+            from app.bench.pg import temporary_postgres
+
+            db_url = stack.enter_context(temporary_postgres())
+        app = None
+        if separate:
+            db_url = db_url or f"sqlite:///{inst / 'preflab.sqlite'}"
+            engine = make_engine(db_url)
+            migrate(engine)
+        else:
+            app = create_app(Settings(instance_path=inst, secret_key="load"))
+            engine = app.extensions["preflab.engine"]
+        _seed(engine, 200_000 if seconds > 30 and not pace and not separate else 50_000, gold)
+        passwords = {f"a{i}": db.transact(engine, create_user, f"a{i}", "annotator") for i in range(annotators)}
+        server = _served(inst, db_url, workers, threads) if separate else _in_process(app, threads)
+        with server as (base, pid):
+            watch = {"web": lambda: processes(parent=pid), "postgres": lambda: processes("postgres")}
+            out = drive(base, passwords, seconds, pace, client_procs, watch)
+        with Session(engine) as s:
+            rows = s.exec(select(func.count()).select_from(Label)).scalar_one()
+            doubled = s.exec(  # gold pairs are answered by everyone: only ordinary pairs can be doubled
+                select(func.count()).select_from(
+                    select(Label.pair_id).join(Pair, Pair.id == Label.pair_id).where(Pair.gold_answer.is_(None))
+                    .group_by(Label.pair_id).having(func.count() > 1).subquery()
+                )
+            ).scalar_one()
+            gold_answers = s.exec(
+                select(func.count()).select_from(Label).join(Pair, Pair.id == Label.pair_id)
+                .where(Pair.gold_answer.is_not(None))
+            ).scalar_one()  # fmt: skip
+        dialect = engine.dialect.name
+        engine.dispose()
 
     def pct(xs, q):
         return round(statistics.quantiles(xs, n=100)[q - 1] * 1000, 2) if len(xs) > 1 else None
@@ -155,7 +172,12 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold:
         "annotators": annotators,
         "seconds": seconds,
         "pace_s": pace,
+        "database": dialect,
+        "server": f"preflab serve --role web --workers {workers}" if separate else "waitress in the benchmark process",
+        "web_processes": workers,
+        "client_processes": client_procs,
         "labels_201": out["codes"].count(201),
+        "labels_per_s": round(out["codes"].count(201) / seconds, 1),
         "label_rows": rows,
         "non_201": sorted(set(c for c in out["codes"] if c != 201)),
         "pairs_labeled_twice": doubled,
@@ -166,11 +188,16 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold:
         "label_ms_p50": pct(out["label"], 50),
         "label_ms_p95": pct(out["label"], 95),
         "lost": out["codes"].count(201) - rows,
+        # CPU seconds over the timed part: web processes, database server, simulated annotators, of
+        # the machine's seconds x cores (what saturates first on one machine)
+        "cpu_s": out["cpu_s"],
+        "machine_cpu_s": round(seconds * (os.cpu_count() or 1), 1),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    name = (f"labels_paced_{pace:g}s" if pace else "labels_load") + ("_gold" if gold else "") + ".json"
-    (out_dir / name).write_text(json.dumps(summary, indent=2) + "\n")
-    engine.dispose()
+    name = (f"labels_paced_{pace:g}s" if pace else "labels_load") + ("_gold" if gold else "")
+    if separate:
+        name += f"_{dialect}_w{workers}"
+    (out_dir / f"{name}.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
@@ -181,7 +208,13 @@ if __name__ == "__main__":
     ap.add_argument("--out", type=Path, default=Path("bench-out"))
     ap.add_argument("--pace", type=float, default=0.0, help="seconds between one annotator's labels (0: saturate)")
     ap.add_argument("--gold", action="store_true", help="qualification and gold pairs on (see _seed)")
+    ap.add_argument("--db", default=None, help="SQLAlchemy URL, or 'pg' for a throwaway PostgreSQL (server in its "
+                    "own process)")  # fmt: skip
+    ap.add_argument("--workers", type=int, default=1, help="web processes (gunicorn for more than 1)")
+    ap.add_argument("--client-procs", type=int, default=2, help="processes the simulated annotators run in")
+    ap.add_argument("--threads", type=int, default=8, help="server threads per web process")
     args = ap.parse_args()
-    if args.pace < 0 or args.annotators < 1 or args.seconds <= 0:
-        ap.error("--pace must be >= 0, --annotators >= 1, --seconds > 0")
-    print(json.dumps(run(args.annotators, args.seconds, args.out, args.pace, args.gold), indent=2))
+    if args.pace < 0 or args.annotators < 1 or args.seconds <= 0 or args.workers < 1 or args.client_procs < 1:
+        ap.error("--pace must be >= 0, --annotators, --workers, --client-procs >= 1, --seconds > 0")
+    print(json.dumps(run(args.annotators, args.seconds, args.out, args.pace, args.gold, args.db, args.workers,
+                         args.client_procs, args.threads), indent=2))  # fmt: skip

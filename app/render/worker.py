@@ -11,6 +11,7 @@ import os
 import signal
 import socket
 import threading
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -154,9 +155,16 @@ def run_worker(
 
     cfg = config or WorkerConfig()
     stop = stop or threading.Event()
+    # The signal handler only flips a flag: Event.set takes the Event's lock, and a second SIGTERM
+    # landing inside the first handler's set (or in this thread's Event.wait) deadlocked a worker.
+    signalled = [False]
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: stop.set())  # finish the pair in hand, then leave
+            signal.signal(sig, lambda *_: signalled.__setitem__(0, True))  # finish the pair in hand, then leave
+
+    def stopping() -> bool:
+        return signalled[0] or stop.is_set()
+
     select_gl_backend()
     engine = make_engine(db_url)
     if clock is utcnow:  # render leases by the database's time: hosts' clocks may differ
@@ -166,10 +174,12 @@ def run_worker(
     done = 0
     renderer = ClipRenderer(render_config)  # one GL context per env for the worker's whole life
     try:
-        while not stop.is_set() and (max_pairs is None or done < max_pairs):
+        while not stopping() and (max_pairs is None or done < max_pairs):
             pair_id = transact(engine, next_claim, cfg, clock())
             if pair_id is None:
-                stop.wait(cfg.poll_s)
+                nap_until = time.monotonic() + cfg.poll_s
+                while not stopping() and time.monotonic() < nap_until:
+                    time.sleep(min(0.05, cfg.poll_s))
                 continue
             with Session(engine) as session:  # read the payload, then let go of the database
                 pair = session.get(Pair, pair_id)

@@ -13,6 +13,7 @@ import json
 import os
 import signal
 import threading
+import time
 from pathlib import Path
 
 import click
@@ -103,6 +104,8 @@ def build_config(env: str, method: str, overrides: tuple[str, ...]):
     show_default="2 (1 on one core)",
     help="Render worker processes; one renders a Meta-World pair in ~2.1 s here, just slower than 2 s a label.",
 )
+@click.option("--render-ahead", default=4, show_default=True, type=click.IntRange(1, 100_000),
+              help="Ready pairs to keep beyond those annotators hold: about the annotators labeling at once.")
 @click.option("--undo-seconds", default=20, show_default=True, help="Undo window; labels are used after it.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64),
               help="Web processes; more than 1 runs them under gunicorn (pre-fork).")
@@ -112,8 +115,8 @@ def build_config(env: str, method: str, overrides: tuple[str, ...]):
          "only. Roles share nothing but --db (clips: see docs).",
 )  # fmt: skip
 def serve_command(
-    env, method, teacher, db_url, media_dir, host, port, overrides, threads, render_workers, undo_seconds, workers,
-    role,
+    env, method, teacher, db_url, media_dir, host, port, overrides, threads, render_workers, render_ahead, undo_seconds,
+    workers, role,
 ) -> None:
     """Run PrefLab: web server, render worker(s) and the learner, until Ctrl-C / SIGTERM (``--role``: a part)."""
     from waitress import create_server
@@ -138,7 +141,8 @@ def serve_command(
     if role == "all":
         click.echo(f"run {run.id} ({run.env}, {run.method}, teacher {run.teacher}){' resumed' if reused else ''}")
     if role in ("all", "web") and workers > 1:
-        return _serve_prefork(settings, engine, role, host, port, workers, threads, render_workers, undo_seconds)
+        return _serve_prefork(settings, engine, role, host, port, workers, threads, render_workers, render_ahead,
+                              undo_seconds)  # fmt: skip
     server = web = sup = None
     if role in ("all", "web"):
         server = create_server(app, host=host, port=port, threads=threads, clear_untrusted_proxy_headers=True)
@@ -149,13 +153,14 @@ def serve_command(
             settings.instance_path,
             settings.media_dir,
             render_workers=render_workers if role in ("all", "render") else 0,
+            render_ahead=render_ahead,
             run_learners=role in ("all", "learner"),
             undo_seconds=undo_seconds,
             log=lambda m: click.echo(m, err=True),
         )
-    done = threading.Event()
+    done = [False]  # a flag, not an Event: Event.set inside a signal handler can deadlock (render worker)
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
+        signal.signal(sig, lambda *_: done.__setitem__(0, True))
     if sup is not None:
         sup.start()
     if web is not None:
@@ -166,7 +171,8 @@ def serve_command(
     else:
         click.echo(f"PrefLab role {role} on {engine.url.render_as_string(hide_password=True)} (pid {os.getpid()})")
     try:
-        while not done.wait(0.5):
+        while not done[0]:
+            time.sleep(0.2)
             if web is not None and not web.is_alive():
                 raise click.ClickException("the web server stopped")
     finally:
@@ -180,7 +186,8 @@ def serve_command(
 
 
 
-def _serve_prefork(settings, engine, role, host, port, workers, threads, render_workers, undo_seconds) -> None:
+def _serve_prefork(settings, engine, role, host, port, workers, threads, render_workers, render_ahead,
+                   undo_seconds) -> None:  # fmt: skip
     """The web part under gunicorn (its master in this process, ``workers`` forked web processes); with
     ``--role all`` the supervisor's children too. gunicorn handles SIGTERM / SIGINT."""
     from app import create_app
@@ -191,7 +198,7 @@ def _serve_prefork(settings, engine, role, host, port, workers, threads, render_
     sup = None
     if role == "all":
         sup = Supervisor(settings.database_url, settings.instance_path, settings.media_dir,
-                         render_workers=render_workers, undo_seconds=undo_seconds,
+                         render_workers=render_workers, render_ahead=render_ahead, undo_seconds=undo_seconds,
                          log=lambda m: click.echo(m, err=True))  # fmt: skip
         sup.start()
 

@@ -84,6 +84,8 @@ class Supervisor:
     instance: Path
     media_dir: Path
     render_workers: int = 1
+    render_ahead: int = 4
+    """Ready pairs the render workers keep beyond those annotators hold (the whole deployment's spare)."""
     undo_seconds: float = 20.0
     poll_s: float = 1.0
     grace_s: float = 60.0
@@ -228,7 +230,8 @@ class Supervisor:
         while len(self.workers) < self.render_workers:
             n = len(self.workers)
             proc = spawn(
-                ["app.render.worker", "--db", self.db_url, "--media", str(self.media_dir)],
+                ["app.render.worker", "--db", self.db_url, "--media", str(self.media_dir),
+                 "--ahead", str(self.render_ahead)],  # fmt: skip
                 self.instance / "logs" / f"render-{n}.log",
             )
             self.workers.append(Child(proc))

@@ -11,11 +11,11 @@ import random
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from datetime import datetime, timezone
+from datetime import datetime, timedelta, timezone
 from typing import TypeVar
 
 from sqlalchemy import Engine, event, text
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.pool import StaticPool
 from sqlmodel import Session, create_engine
 
@@ -24,12 +24,18 @@ T = TypeVar("T")
 
 WRITE_OPTION = "preflab_write"
 LOCK_RETRIES = 4
+POOL_SIZE = 20  # connections kept open per process on a server database (as many again in a burst)
 
 
 def make_engine(url: str, busy_ms: int = 20_000) -> Engine:
     """An engine for ``url``; SQLite connections get the pragmas and immediate write transactions."""
     if not url.startswith("sqlite"):
-        return create_engine(url, pool_pre_ping=True)
+        # No pre-ping: it costs a round trip per checkout (4 per label); a connection the server dropped
+        # fails once instead, SQLAlchemy then discards the whole pool, and ``transact`` retries.
+        # A request holds up to two connections (its read session and a write), a web process runs
+        # 8 threads: a pool of 5 would open and close server connections all the time (a backend
+        # process each: that churn, not the queries, was what saturated 2 cores at ~70 labels/s).
+        return create_engine(url, pool_size=POOL_SIZE, max_overflow=POOL_SIZE)
     kwargs: dict = {"connect_args": {"check_same_thread": False, "timeout": busy_ms / 1000}}
     if url in ("sqlite://", "sqlite:///:memory:"):
         kwargs["poolclass"] = StaticPool
@@ -73,28 +79,44 @@ def is_locked(exc: BaseException) -> bool:
 
 
 def transact(engine: Engine, fn: Callable[..., T], *args, **kwargs) -> T:
-    """Run ``fn(session, *args, **kwargs)`` in one write transaction, retrying a few times if locked."""
+    """Run ``fn(session, *args, **kwargs)`` in one write transaction, retrying a few times if locked
+    (SQLite) or once on a connection the server had dropped (a restarted PostgreSQL)."""
     for attempt in range(LOCK_RETRIES):
         try:
             with write_session(engine) as session:
                 return fn(session, *args, **kwargs)
-        except OperationalError as exc:
+        except DBAPIError as exc:
+            if exc.connection_invalidated and attempt == 0:
+                continue
             if not is_locked(exc) or attempt == LOCK_RETRIES - 1:
                 raise
             time.sleep(0.05 * (2**attempt) * (1 + random.random()))
     raise AssertionError("unreachable")
 
 
-def database_clock(engine: Engine, fallback: Callable[[], datetime]) -> Callable[[], datetime]:
-    """A clock that reads the database server's time (aware UTC), so processes on hosts whose clocks
+def database_clock(engine: Engine, fallback: Callable[[], datetime], resync_s: float = 30.0) -> Callable[[], datetime]:
+    """A clock that follows the database server's time (aware UTC), so processes on hosts whose clocks
     differ by a few seconds agree on leases and reservations; for SQLite, which lives on this host,
-    ``fallback`` itself (the host's clock)."""
+    ``fallback`` itself (the host's clock). The server is asked every ``resync_s`` seconds, not on
+    every call: its offset from ``fallback`` is kept (a query per request cost two round trips)."""
     if engine.dialect.name == "sqlite":
         return fallback
+    synced: list = [None, 0.0]  # [offset from fallback, monotonic time of the last sync]
+
+    def sync() -> timedelta:
+        with engine.connect() as conn:
+            before = fallback()
+            value = conn.execute(text("SELECT CURRENT_TIMESTAMP")).scalar_one()
+            after = fallback()
+        server = value.astimezone(timezone.utc) if value.tzinfo else value.replace(tzinfo=timezone.utc)
+        offset = server - (before + (after - before) / 2)  # the server read mid-way through the round trip
+        synced[:] = [offset, time.monotonic()]
+        return offset
 
     def now() -> datetime:
-        with engine.connect() as conn:
-            value = conn.execute(text("SELECT CURRENT_TIMESTAMP")).scalar_one()
-        return value.astimezone(timezone.utc) if value.tzinfo else value.replace(tzinfo=timezone.utc)
+        offset, at = synced
+        if offset is None or time.monotonic() - at > resync_s:
+            offset = sync()
+        return fallback() + offset
 
     return now

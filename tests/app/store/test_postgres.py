@@ -5,58 +5,27 @@ Skipped when no PostgreSQL binaries (``initdb``) or no psycopg driver are instal
 
 from __future__ import annotations
 
-import os
 import shutil
-import socket
-import subprocess
-import tempfile
 import uuid
-from pathlib import Path
 
 import pytest
 from sqlalchemy import text
 
 from app import create_app
+from app.bench.pg import pg_binary, temporary_postgres
 from app.config import Settings
 from app.store.engine import make_engine, transact
 from app.store.users import create_user
 from tests.app.conftest import claim_all
 
-PG_BIN = Path("/usr/lib/postgresql/15/bin")
-
-
-def _bin(name: str) -> str | None:
-    return shutil.which(name) or (str(PG_BIN / name) if (PG_BIN / name).exists() else None)
-
 
 @pytest.fixture(scope="module")
 def pg_server():
     pytest.importorskip("psycopg")
-    initdb, pg_ctl = _bin("initdb"), _bin("pg_ctl")
-    if not (initdb and pg_ctl):
+    if not (pg_binary("initdb") and pg_binary("pg_ctl")):
         pytest.skip("PostgreSQL binaries not installed")
-    data = Path(tempfile.mkdtemp(prefix="preflab-pg-"))
-    as_user: list[str] = []
-    if os.geteuid() == 0:  # postgres refuses to run as root
-        shutil.chown(data, "postgres")
-        as_user = ["runuser", "-u", "postgres", "--"]
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    subprocess.run(
-        [*as_user, initdb, "-D", str(data / "db"), "-A", "trust", "-U", "preflab"],
-        check=True,
-        capture_output=True,
-    )
-    opts = f"-p {port} -h 127.0.0.1 -k {data} -c fsync=off"
-    subprocess.run(
-        [*as_user, pg_ctl, "-D", str(data / "db"), "-o", opts, "-l", str(data / "log"), "-w", "start"],
-        check=True,
-        capture_output=True,
-    )
-    yield f"postgresql+psycopg://preflab@127.0.0.1:{port}/postgres"
-    subprocess.run([*as_user, pg_ctl, "-D", str(data / "db"), "-m", "immediate", "stop"], capture_output=True)
-    shutil.rmtree(data, ignore_errors=True)
+    with temporary_postgres(fsync=False) as url:
+        yield url
 
 
 @pytest.fixture
@@ -200,7 +169,6 @@ def test_processes_take_the_time_from_the_database_server(pg_url, tmp_path):
 def test_a_clip_rendered_on_one_host_is_served_by_another(pg_url, tmp_path, clip_files, auth_helpers, pair_inserter):
     """Issue 13: render and web processes share only the database. The worker's finish stores the clips
     with the pair's ready mark; a web process with an empty media folder serves them, ranges included."""
-    import shutil
     from datetime import datetime, timezone
 
     from sqlalchemy import update
@@ -277,3 +245,27 @@ def test_web_processes_on_two_hosts_share_sessions_and_side_draws(pg_url, tmp_pa
     assert set(got) == {key}
     for app in (a, b):
         app.extensions["preflab.engine"].dispose()
+
+
+def test_a_write_after_the_server_dropped_every_connection_succeeds(pg_url):
+    """No pre-ping (a round trip per checkout): a restarted server's dead connections fail once, the
+    pool is discarded, and ``transact`` retries on a fresh connection."""
+    from sqlmodel import Session, select
+
+    from app.store.migrations import migrate
+    from app.store.models import Annotator
+
+    engine = make_engine(pg_url)
+    migrate(engine)
+    transact(engine, create_user, "before", "annotator")
+    admin = make_engine(pg_url).execution_options(isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        sql = ("SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
+               "WHERE datname = current_database() AND pid <> pg_backend_pid()")
+        dropped = c.execute(text(sql)).scalar_one()
+    assert dropped >= 1  # the engine's pooled connection is now dead
+    transact(engine, create_user, "after", "annotator")
+    with Session(engine) as s:
+        assert sorted(s.exec(select(Annotator.name)).all()) == ["after", "before"]
+    engine.dispose()
+    admin.dispose()
