@@ -17,10 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import statistics
-import subprocess
-import sys
 import tempfile
 import threading
 from contextlib import ExitStack, contextmanager
@@ -100,28 +97,15 @@ def _in_process(app, threads: int):
 
 @contextmanager
 def _served(inst: Path, url: str, workers: int, threads: int):
-    """``preflab serve --role web --workers N`` in its own process, on ``url``; yields its base URL."""
-    cmd = [sys.executable, "-c", "from app.cli import main; main()", "serve", "--role", "web", "--db", url,
-           "--port", "0", "--workers", str(workers), "--threads", str(threads), "--media", str(inst / "media")]
-    env = {k: v for k, v in os.environ.items() if k not in ("DATABASE_URL", "SECRET_KEY")}
-    proc = subprocess.Popen(cmd, cwd=inst, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines = []
+    """``preflab serve --role web --workers N`` in its own process, on ``url``; yields its URL and pid."""
+    from app.bench.serve import ServeProcess
+
+    proc = ServeProcess(inst, ["--role", "web", "--db", url, "--workers", str(workers), "--threads", str(threads),
+                               "--media", str(inst / "media")]).start()  # fmt: skip
     try:
-        for line in proc.stdout:
-            lines.append(line)
-            if line.startswith("PrefLab serving on "):
-                base = line.split()[3].rstrip("/")
-                break
-        else:
-            raise RuntimeError("the server did not start:\n" + "".join(lines))
-        threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
-        yield base, proc.pid
+        yield proc.url.rstrip("/"), proc.proc.pid
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        proc.stop(timeout=60)
 
 
 def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold: bool = False,

@@ -16,8 +16,6 @@ import argparse
 import json
 import os
 import signal
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -52,26 +50,20 @@ def _seed(url: str, env: str, segments: list) -> tuple:
     return engine, ids
 
 
-def _start(url: str) -> subprocess.Popen:
+def _start(url: str):
     """One render host: its own working folder and media folder, nothing shared but ``url``; no
     render-ahead cap (no annotators here: the cap would stop the farm after a few pairs)."""
+    from app.bench.serve import ServeProcess
+
     home = Path(tempfile.mkdtemp(prefix="preflab-render-host-"))
-    cmd = [sys.executable, "-c", "from app.cli import main; main()", "serve", "--role", "render", "--db", url,
-           "--render-workers", "1", "--render-ahead", "100000", "--media", str(home / "media")]  # fmt: skip
-    env = {k: v for k, v in os.environ.items() if k != "DATABASE_URL"}
-    return subprocess.Popen(cmd, cwd=home, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)  # fmt: skip
+    return ServeProcess(home, ["--role", "render", "--db", url, "--render-workers", "1", "--render-ahead", "100000",
+                               "--media", str(home / "media")]).start()  # fmt: skip
 
 
-def _stop(procs: list[subprocess.Popen]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(60)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
+def _stop(hosts: list) -> None:
+    for h in hosts:
+        if h.proc.poll() is None:
+            h.stop(timeout=60)
 
 
 def _ready_count(engine) -> int:
@@ -137,7 +129,7 @@ def kill_mid_clip(server: str, env: str, segments: list, lease_s: float = 60.0) 
         while victim is None and time.monotonic() < end:  # a lease held by a worker of process 0
             with Session(engine) as s:
                 held = s.exec(select(Pair.id, Pair.render_worker).where(Pair.render_status == "rendering")).all()
-            tree = _tree(procs[0].pid)
+            tree = _tree(procs[0].proc.pid)
             for pid, worker in held:
                 if worker and int(worker.rsplit(":", 1)[1]) in tree:
                     victim, orphan, victim_pids = procs[0], pid, tree
