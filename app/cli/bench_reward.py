@@ -80,7 +80,8 @@ def _apply_sets(cfg, overrides):
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a BenchConfig, RewardConfig or SemiConfig field, e.g. semi_threshold=0.95.")
 @click.option("--tier", type=click.Choice(["validation", "main", "ablation", "breadth", "size"]), default=None,
-              help="Run a whole tier of docs/benchmarks.md into --out/<run>/ (ignores the run options above).")
+              help="Run a whole tier of docs/benchmarks.md into --out/<run>/ (ignores the run options above but "
+                   "--labels, which then fits only those budgets now: a slice).")
 @click.option("--only", default="", help="With --tier: comma-separated run names to do (default all).")
 @click.option("--report-only", is_flag=True,
               help="Fit nothing: write the tables from the fits already journaled in --out (a stopped sweep so far).")
@@ -99,8 +100,9 @@ def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, 
     if tier is not None:
         from learner.bench.tiers import run_tier
 
+        slice_ = tuple(_int_list(labels, "--labels")) if labels else ()
         done = run_tier(tier, out, make_runner(jobs, ray_address), cache_dir, tuple(n for n in only.split(",") if n),
-                        report_only=report_only)  # fmt: skip
+                        report_only=report_only, labels=slice_)  # fmt: skip
         for r in done:
             click.echo(f"{r['name']}: {r['fits']} fits in {r['wall_s']:.0f} s -> {out}/{r['name']}/")
         return

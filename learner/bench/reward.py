@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Collection
 from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
@@ -241,10 +242,12 @@ def fit_task(source: Source, method: str, n: int, seed: int, cfg: BenchConfig, t
 def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds: list[int], out: str | Path,
                   cfg: BenchConfig = BenchConfig(), pool_file: str | Path | None = None, teacher: str = "oracle",
                   cache_dir: str | Path | None = None, show_progress: bool = True,
-                  runner: Runner | None = None, report_only: bool = False) -> list[dict]:  # fmt: skip
+                  runner: Runner | None = None, report_only: bool = False,
+                  fit_labels: Collection[int] | None = None) -> list[dict]:  # fmt: skip
     """Every method × budget × seed through ``runner``; writes the report (``learner/bench/report.py``).
     Each finished fit is journaled in ``out/fits.jsonl``: the same call again runs only the missing ones;
-    ``report_only`` runs none and reports what the journal holds."""
+    ``report_only`` runs none and reports what the journal holds; ``fit_labels`` fits only those budgets
+    now (a slice of a long sweep) while the report still covers every budget in the journal."""
     from tqdm import tqdm
 
     from learner.bench.report import write_outputs
@@ -283,7 +286,7 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
     # A runner on other hosts (Ray) gets the pool itself, once, instead of a path on this one.
     shipped = (Shared(loaded),) if getattr(runner, "ships_data", False) else ()
     tasks = [((n, s, m), fit_task, (source, m, n, s, cfg, teacher, *shipped)) for n, s, m in keys
-             if (n, s, m) not in log.done and not report_only]  # fmt: skip
+             if (n, s, m) not in log.done and not report_only and (fit_labels is None or n in fit_labels)]  # fmt: skip
     rows = [log.done[k]["row"] for k in keys if k in log.done]
     curve = [c for k in keys if k in log.done for c in log.done[k]["curve"]]
     failures: list[str] = []

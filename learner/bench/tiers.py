@@ -91,8 +91,10 @@ def tier_config(run: TierRun) -> BenchConfig:
 
 
 def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir: str | Path | None = None,
-             only: tuple[str, ...] = (), report_only: bool = False) -> list[dict]:  # fmt: skip
-    """Every run of tier ``name`` (or the ``only`` ones) into ``out/<run>/``; returns their summaries."""
+             only: tuple[str, ...] = (), report_only: bool = False,
+             labels: tuple[int, ...] = ()) -> list[dict]:  # fmt: skip
+    """Every run of tier ``name`` (or the ``only`` ones) into ``out/<run>/``; returns their summaries.
+    ``labels``: fit only these budgets now (a slice; each run's report still covers its whole journal)."""
     if name not in TIERS:
         raise ValueError(f"unknown tier {name!r}; choose one of {', '.join(TIERS)}")
     out = Path(out)
@@ -107,7 +109,7 @@ def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir
         t0 = time.perf_counter()
         rows = run_benchmark(run.env, list(run.labels), list(run.methods), list(run.seeds), out / run.name,
                              tier_config(run), teacher=run.teacher, cache_dir=cache_dir, runner=runner,
-                             report_only=report_only)  # fmt: skip
+                             report_only=report_only, fit_labels=labels or None)  # fmt: skip
         if report_only:  # the log keeps the wall time of the runs that fitted
             done.append({"name": run.name, "fits": len(rows), "wall_s": round(time.perf_counter() - t0, 1)})
             continue

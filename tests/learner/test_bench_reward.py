@@ -294,3 +294,28 @@ def test_a_stopped_sweep_resumes_from_its_journal_and_refuses_another_pool(pool,
     with pytest.raises(ValueError, match="another pool, config or teacher"):
         sweep(out, Serial(), cfg=replace(QUICK, eval_pairs=QUICK.eval_pairs + 1))
     assert len((out / JOURNAL).read_text().splitlines()) == 1 + 4  # refused: changed nothing
+
+
+def test_a_slice_fits_only_its_budgets_and_reports_the_whole_journal(pool, cache, tmp_path):
+    from learner.bench.reward import run_benchmark
+    from learner.bench.runner import Serial
+
+    class Counting(Serial):
+        def run(self, tasks):
+            tasks = list(tasks)
+            self.keys = [k for k, _, _ in tasks]
+            return super().run(tasks)
+
+    def sweep(runner, fit_labels):
+        return run_benchmark(ENV, [10, 20], ["pebble"], [0, 1], tmp_path, QUICK, cache_dir=cache, show_progress=False,
+                             runner=runner, fit_labels=fit_labels)  # fmt: skip
+
+    first = Counting()
+    rows = sweep(first, {20})
+    assert first.keys == [(20, 0, "pebble"), (20, 1, "pebble")] and len(rows) == 2
+    assert "partial: 2 of 4 fits" in (tmp_path / "table.md").read_text()
+    second = Counting()
+    rows = sweep(second, {10, 20})  # the next slice: only what is missing, then the whole table
+    assert second.keys == [(10, 0, "pebble"), (10, 1, "pebble")]
+    assert sorted((r["labels"], r["seed"]) for r in rows) == [(10, 0), (10, 1), (20, 0), (20, 1)]
+    assert "partial" not in (tmp_path / "table.md").read_text()
