@@ -57,6 +57,9 @@ def _mean_table(rows: list[dict], keys: list[tuple[str, str, str]]) -> str:
     for m in methods:
         cells = []
         for n in budgets:
+            if (m, n) not in stats[keys[0][0]]:  # a slice not run yet for this method
+                cells.append("–")
+                continue
             parts = []
             for k, label, fmt in keys:
                 v = stats[k][(m, n)][0]

@@ -67,3 +67,25 @@ def test_half_labels_table_pairs_each_method_at_n_with_pebble_at_2n():
     assert cells[0].startswith("Δ +0.100") and cells[0].endswith("beats")  # 0.90+s vs 0.80+s: exactly +0.1
     assert cells[1].startswith("Δ -0.100") and cells[1].endswith("worse")
     assert half_labels_table([r for r in rows if r["method"] != "pebble"]) == ""
+
+
+def test_report_of_a_sliced_journal_leaves_missing_cells_empty(tmp_path):
+    # Budget-major slices: pebble has run every budget, ns only the first. Every table still renders.
+    from learner.bench.report import write_outputs
+
+    rows, curve = [], []
+    for s in range(4):
+        for n in (50, 100):
+            rows.append({"method": "pebble", "labels": n, "seed": s, "accuracy": 0.8 + n / 1000, "trap_accuracy": 0.9,
+                         "spearman": 0.7, "pseudo_labels": 0, "pseudo_label_accuracy": math.nan,
+                         "train_accuracy": 1.0, "teacher_train_accuracy": math.nan, "updates": 800, "fit_s": 2.0})
+            curve += [{"labels": n, "seed": s, "factor": f, "updates": int(800 * f), "fit_s": 2.0 * f,
+                       "accuracy": 0.8 + n / 1000, "train_accuracy": 1.0} for f in (1.0, 2.0)]  # fmt: skip
+        rows.append({**rows[-2], "method": "ns", "accuracy": 0.9, "pseudo_labels": 300, "pseudo_label_accuracy": 0.9,
+                     "teacher_train_accuracy": 1.0, "updates": 1600, "fit_s": 3.0})  # fmt: skip
+    write_outputs(rows, curve, tmp_path, title="sliced")
+    table = (tmp_path / "table.md").read_text()
+    assert "| ns | 0.900 **Δ +0.050 [+0.050, +0.050]** | – |" in table
+    assert "| ns | pl 300, pl acc 0.900, train 1.000, upd 1600, s 3.0 | – |" in table
+    assert "| ns | Δ +0.000 [+0.000, +0.000] tie |" in table  # ns at 50 against pebble at 100
+    assert (tmp_path / "accuracy.png").stat().st_size > 0
