@@ -14,6 +14,7 @@ from learner.bench.pairs_jsonl import PairFileError, read_pairs, write_pairs
 from learner.bench.pool import PoolConfig, build_pool, cache_path, get_pool, load_pool
 from learner.bench.report import COLUMNS
 from learner.bench.reward import quick_config
+from learner.bench.runner import Serial
 from learner.bench.split import file_split, near_duplicates, pairs_of, pool_split
 
 ENV = "button-press"  # scripted policy, no SAC run: the fastest pool to build
@@ -30,6 +31,15 @@ def pool(cache):
     built, hit = get_pool(ENV, 0, QUICK.pool, cache)
     assert not hit
     return built
+
+
+class Counting(Serial):
+    """The serial runner, noting which fits it was given."""
+
+    def run(self, tasks):
+        tasks = list(tasks)
+        self.keys = [k for k, _, _ in tasks]
+        return super().run(tasks)
 
 
 def _split(pool, n_lab, n_unl, seed):
@@ -237,7 +247,7 @@ def test_walker_twins_branch_from_a_sac_rollout():
 
 def test_same_seeds_same_results_whichever_runner(pool, cache, tmp_path):
     from learner.bench.reward import run_benchmark
-    from learner.bench.runner import LocalPool, Serial
+    from learner.bench.runner import LocalPool
 
     outs = []
     for name, runner in (("serial", Serial()), ("pool", LocalPool(workers=2))):
@@ -263,13 +273,6 @@ def test_walker_twins_branch_where_the_original_does_well():
 def test_a_stopped_sweep_resumes_from_its_journal_and_refuses_another_pool(pool, cache, tmp_path):
     from learner.bench.fit_log import JOURNAL
     from learner.bench.reward import run_benchmark
-    from learner.bench.runner import Serial
-
-    class Counting(Serial):
-        def run(self, tasks):
-            tasks = list(tasks)
-            self.keys = [k for k, _, _ in tasks]
-            return super().run(tasks)
 
     def sweep(out, runner, labels=(10, 20), cfg=QUICK):
         return run_benchmark(ENV, list(labels), ["pebble", "pl"], [0], out, cfg, cache_dir=cache,
@@ -298,13 +301,6 @@ def test_a_stopped_sweep_resumes_from_its_journal_and_refuses_another_pool(pool,
 
 def test_a_slice_fits_only_its_budgets_and_reports_the_whole_journal(pool, cache, tmp_path):
     from learner.bench.reward import run_benchmark
-    from learner.bench.runner import Serial
-
-    class Counting(Serial):
-        def run(self, tasks):
-            tasks = list(tasks)
-            self.keys = [k for k, _, _ in tasks]
-            return super().run(tasks)
 
     def sweep(runner, fit_labels):
         return run_benchmark(ENV, [10, 20], ["pebble"], [0, 1], tmp_path, QUICK, cache_dir=cache, show_progress=False,
