@@ -22,7 +22,7 @@ from learner.bench.stats import by_seed, markdown_table, mean_ci, paired, summar
 
 COLUMNS = ("method", "labels", "seed", "accuracy", "trap_accuracy", "random_accuracy", "spearman", "unlabeled",
            "pseudo_labels", "pseudo_label_accuracy", "train_accuracy", "teacher_train_accuracy", "updates",
-           "fit_s", "test_pairs", "test_traps", "near_duplicates_dropped", "teacher")  # fmt: skip
+           "fit_s", "test_pairs", "test_traps", "near_duplicates_dropped", "teacher", "label_accuracy")  # fmt: skip
 CURVE_COLUMNS = ("labels", "seed", "factor", "updates", "fit_s", "train_accuracy", "accuracy", "trap_accuracy")
 SELF_TRAINING = ("ns", "strapper")
 
@@ -138,13 +138,18 @@ def write_outputs(rows: list[dict], curve: list[dict], out: Path, title: str = "
     for key, name in (("accuracy", "Preference accuracy (held-out)"), ("trap_accuracy", "Accuracy on trap twins"),
                       ("spearman", "Spearman ρ, predicted vs true segment return")):  # fmt: skip
         parts += [f"## {name}", "", markdown_table(rows, key), ""]
+    # A scripted teacher other than the oracle: how right its labels were is part of what each fit saw.
+    noisy = any(r.get("teacher", "oracle") != "oracle" for r in rows)
+    did = [("label_accuracy", "labels right", ".3f")] if noisy else []
+    right = "labels right: the teacher's labels' agreement with the oracle (an equal label counts ½); "
     parts += ["## What each fit did", "",
-              "pl: distinct unlabeled pairs kept (confidence ≥ τ at least once, or in the teacher's round), "
+              (right if noisy else "")
+              + "pl: distinct unlabeled pairs kept (confidence ≥ τ at least once, or in the teacher's round), "
               "pl acc: their agreement with the oracle; train: accuracy on the labels after the last update "
               "(teacher's for ns/strapper in the next table); upd: minibatch updates (teacher + student); s: seconds.",
               "", _mean_table(rows, [("pseudo_labels", "pl", ".0f"), ("pseudo_label_accuracy", "pl acc", ".3f"),
                                      ("train_accuracy", "train", ".3f"), ("updates", "upd", ".0f"),
-                                     ("fit_s", "s", ".1f")]), "",
+                                     ("fit_s", "s", ".1f"), *did]), "",
               "Lowest train accuracy over seeds (students; teachers for ns/strapper):", "",
               _min_table(rows), ""]  # fmt: skip
     half = half_labels_table(rows)

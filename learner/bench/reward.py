@@ -209,6 +209,10 @@ def fit_task(source: Source, method: str, n: int, seed: int, cfg: BenchConfig, t
     split = _split(source, n, n_unl, seed, cfg)
     y = make_teacher(teacher, seed).label(split.labeled.window(split.margin))
     y_test = ScriptedTeacher(TeacherConfig(), seed).label(split.test.window(split.margin))
+    # How right the labels were (a noisy teacher's actual noise): 1 - |y - oracle| over the labels given.
+    given = ~np.isnan(y)
+    y_true = ScriptedTeacher(TeacherConfig(), seed).label(split.labeled.window(split.margin))
+    label_accuracy = float(1 - np.abs(y[given] - y_true[given]).mean()) if given.any() else math.nan
     obs_dim, act_dim = split.labeled.left.obs.shape[-1], split.labeled.left.actions.shape[-1]
     model = RewardEnsemble(obs_dim, act_dim, cfg.reward, seed=seed)  # same initial weights for every method
     updates = schedule_updates(int((~np.isnan(y)).sum()), cfg.reward)
@@ -226,7 +230,7 @@ def fit_task(source: Source, method: str, n: int, seed: int, cfg: BenchConfig, t
         fit_s = time.perf_counter() - t0
         metrics = evaluate(model, split, y_test)
     teacher_fit = info.get("teacher_fit", {})
-    row = {"method": method, "labels": n, "seed": seed, **metrics,
+    row = {"method": method, "labels": n, "seed": seed, **metrics, "label_accuracy": label_accuracy,
            "unlabeled": len(split.unlabeled), "pseudo_labels": info.get("pseudo_labels", 0),
            "pseudo_label_accuracy": info.get("pseudo_label_accuracy", math.nan),
            "train_accuracy": info.get("train_accuracy", math.nan),
@@ -290,7 +294,9 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
     rows = [log.done[k]["row"] for k in keys if k in log.done]
     curve = [c for k in keys if k in log.done for c in log.done[k]["curve"]]
     failures: list[str] = []
-    with tqdm(total=len(keys), initial=len(keys) - len(tasks), desc="fits", unit="fit",
+    # The bar counts this call's scope: a budget slice's bar ends at the slice, not at the whole sweep.
+    scope = sum(1 for n, _, _ in keys if fit_labels is None or n in fit_labels)
+    with tqdm(total=scope, initial=scope - len(tasks), desc="fits", unit="fit",
               disable=not show_progress) as bar:  # fmt: skip
         for (n, s, m), result in runner.run(tasks):
             if isinstance(result, Exception):

@@ -77,10 +77,10 @@ def markdown_table(rows: list[dict], key: str, base: str = "pebble") -> str:
 
 
 def summarise(rows: list[dict], key: str) -> dict[tuple[str, int], tuple[float, float, int]]:
-    """(method, labels) -> (mean, std over seeds, seeds) of ``key``, NaNs left out."""
+    """(method, labels) -> (mean, std over seeds, seeds) of ``key``, NaNs (and rows without it) left out."""
     out = {}
     for m, n in dict.fromkeys((r["method"], r["labels"]) for r in rows):
-        v = np.array([r[key] for r in rows if r["method"] == m and r["labels"] == n], np.float64)
+        v = np.array([r.get(key, math.nan) for r in rows if r["method"] == m and r["labels"] == n], np.float64)
         v = v[~np.isnan(v)]
         out[(m, n)] = (float(v.mean()) if len(v) else math.nan, float(v.std()) if len(v) else math.nan, len(v))
     return out

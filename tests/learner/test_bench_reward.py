@@ -163,10 +163,12 @@ def test_quick_benchmark_end_to_end(pool, cache, tmp_path):
             assert int(r["updates"]) == 2 * QUICK.reward.reward_updates
         else:
             assert int(r["updates"]) == QUICK.reward.reward_updates
+        assert float(r["label_accuracy"]) == 1.0  # the oracle's labels are the oracle's
         if r["method"] != "pebble" and int(r["pseudo_labels"]):
             assert 0.0 <= float(r["pseudo_label_accuracy"]) <= 1.0
     table = (out / "table.md").read_text()
     assert "| strapper |" in table and "Accuracy on trap twins" in table and "20 labels" in table
+    assert "labels right" not in table  # only a noisy teacher's table says how right its labels were
     assert "vs pebble at equal updates" in table and "vs pebble at equal wall clock" in table
     curve = _rows(out / "curve.csv")
     assert {float(c["factor"]) for c in curve} == set(QUICK.curve)
@@ -197,6 +199,10 @@ def test_bench_reward_on_a_jsonl_file(pool, tmp_path):
     rows = _rows(out / "results.csv")
     assert len(rows) == 2 and all(r["teacher"] == "mistake:eps=0.2" for r in rows)
     assert all(int(r["test_traps"]) == back_trap[s.index["test"]].sum() > 0 for r in rows)
+    # ε = 0.2 flips about 2 of the 10 labels: the row says how many were right, the same for both methods.
+    right = {float(r["label_accuracy"]) for r in rows}
+    assert len(right) == 1 and 0.5 <= right.pop() < 1.0
+    assert "labels right" in (out / "table.md").read_text()
 
 
 def test_bad_jsonl_line_is_reported_with_its_number(pool, tmp_path):
