@@ -126,8 +126,9 @@ class SemiConfig:
     """Amplitude scaling s·z, z ~ U[low, high], lower end: STRAPPER §5.2."""
     semi_amp_high: float = 1.005
     """Amplitude scaling upper end: STRAPPER §5.2."""
-    semi_crop_aligned: bool = False
-    """One crop start for both sides of a pair instead of one per side (SURF draws them per side)."""
+    semi_crop_aligned: bool = True
+    """One crop start for both sides of a pair; SURF draws one per side (False). Chosen on the validation
+    pools: surf +0.145 / +0.074 on button-press at 50 / 200 labels, ties elsewhere (docs/benchmarks.md)."""
     semi_peer_alpha: float = 1.0
     """α of the peer term: Eq. peerloss has 1 (the paper's); 0 turns STRAPPER into NS-with-crops."""
     semi_iterations: int = 1

@@ -31,7 +31,7 @@ def pseudo_label(
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Teacher's ensemble-mean soft labels ``P`` ``(Nu,)`` and confidences max(P, 1-P) ``(Nu,)``.
 
-    With ``augment_views`` the teacher sees an amplitude-scaled, temporally cropped copy (STRAPPER §4.1);
+    With ``augment_views`` the teacher sees an amplitude-scaled, temporally cropped copy (STRAPPER §5.1);
     without, the uncropped core (SURF's pseudo-labeling window).
     """
     out = []

@@ -7,7 +7,8 @@ writes ``DIR/tier.json`` (the runs, their wall time). The tiers:
   schedule in ``learner.config.REWARD_SCHEDULES`` was chosen from, and the τ / α sweeps.
 - ``main``: walker_walk and button-press, all seven methods, 50-1000 labels, 10 paired seeds, oracle;
   and strapper with the validation sweep's α = 0.5 on the same seeds.
-- ``ablation``: aligned vs independent crop starts (surf, strapper) on the main tier's pools.
+- ``ablation``: aligned crop starts (the default) for the five crop methods on the main tier's pools,
+  paired with the main tier, which runs SURF's independent per-side starts (the reference).
 - ``breadth``: four more envs (pebble, surf, strapper; 50/200/1000 labels; 5 seeds), and B-Pref's
   mistake (ε = 0.1) and stochastic teachers on walker_walk and button-press.
 - ``size``: the paper's reward nets (3 × 256×3, batch 128, μ = 4), pebble/surf/strapper, 5 seeds.
@@ -42,6 +43,9 @@ class TierRun:
     paper: bool = False
     sets: dict = field(default_factory=dict)
     """BenchConfig / SemiConfig / RewardConfig fields (by name) changed for this run."""
+    aligned_crops: bool = False
+    """Crop starts: SURF's, one per side (False: the reference the paper's comparison runs, and what every
+    tier but the ablation was journaled with), or one per pair (PrefLab's default, chosen on the validation pools)."""
 
 
 def _validation() -> list[TierRun]:
@@ -65,8 +69,11 @@ TIERS: dict[str, list[TierRun]] = {
     # the default, so the tuned value is its own row, on the same seeds (paired with the table above).
     + [TierRun(f"main-{e}-alpha0.5", e, ("strapper",), BUDGETS, TEN, sets={"semi_peer_alpha": 0.5})
        for e in MAIN_ENVS],
-    "ablation": [TierRun(f"aligned-{e}", e, ("surf", "strapper"), BUDGETS, TEN, sets={"semi_crop_aligned": True})
-                 for e in MAIN_ENVS],  # fmt: skip
+    "ablation": [TierRun(f"aligned-{e}", e, ("surf", "strapper"), BUDGETS, TEN, aligned_crops=True)
+                 for e in MAIN_ENVS]
+    # cr, fixmatch and ns were added after surf and strapper had run: their own runs, so those journals stay valid.
+    + [TierRun(f"aligned-{e}-more", e, ("cr", "fixmatch", "ns"), BUDGETS, TEN, aligned_crops=True)
+       for e in MAIN_ENVS],
     "breadth": [TierRun(f"breadth-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE)
                 for e in BREADTH_ENVS]
     + [TierRun(f"{t.split(':')[0]}-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE, teacher=t)
@@ -79,7 +86,7 @@ TIERS: dict[str, list[TierRun]] = {
 def tier_config(run: TierRun) -> BenchConfig:
     """The BenchConfig of one tier run: the cpu (or paper) sizes with ``run.sets`` applied."""
     cfg = paper_config() if run.paper else BenchConfig()
-    for key, value in run.sets.items():
+    for key, value in {"semi_crop_aligned": run.aligned_crops, **run.sets}.items():
         for part in ("semi", "reward"):
             sub = getattr(cfg, part)
             if hasattr(sub, key):

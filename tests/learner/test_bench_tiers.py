@@ -39,3 +39,19 @@ def test_tier_sizes_match_the_issue():
 def test_unknown_tier_is_refused(tmp_path):
     with pytest.raises(ValueError, match="unknown tier 'huge'"):
         run_tier("huge", tmp_path)
+
+
+def test_the_ablation_differs_from_the_main_tier_in_its_crops_only():
+    from dataclasses import replace
+
+    main = {r.env: r for r in TIERS["main"] if not r.sets}
+    for r in TIERS["ablation"]:
+        twin = main[r.env]
+        assert r.aligned_crops and not twin.aligned_crops
+        assert set(r.methods) <= set(twin.methods) and r.seeds == twin.seeds and r.labels == twin.labels
+        a, b = tier_config(r), tier_config(twin)
+        assert a.semi.semi_crop_aligned and not b.semi.semi_crop_aligned
+        assert replace(a, semi=replace(a.semi, semi_crop_aligned=False)) == b
+    # The other tiers keep SURF's per-side starts, as the main tier they are compared with (and were journaled with).
+    for name in ("validation", "main", "breadth", "size"):
+        assert not any(tier_config(r).semi.semi_crop_aligned for r in TIERS[name])

@@ -97,7 +97,7 @@ def test_pseudo_targets_threshold_drops_low_confidence():
 
 
 def test_crop_params_aligned_and_inside():
-    cfg, s = SemiConfig(semi_crop_window=5, semi_crop_range=5), 60
+    cfg, s = SemiConfig(semi_crop_window=5, semi_crop_range=5, semi_crop_aligned=False), 60
     starts, lengths = crop_params((3, 500), s, cfg, np.random.default_rng(0))
     assert starts.shape == (3, 500, 2) and lengths.shape == (3, 500)
     assert lengths.min() == 45 and lengths.max() == 55  # SURF: H ± c around the core H = S - 2w
@@ -290,14 +290,14 @@ def test_no_crop_methods_never_read_the_margins():
 
 
 def test_crop_margin_and_aligned_starts():
-    cfg = SemiConfig(semi_crop_window=5, semi_crop_range=5)
+    cfg = SemiConfig(semi_crop_window=5, semi_crop_range=5, semi_crop_aligned=False)
     starts, lengths = crop_params((2000,), 60, cfg, np.random.default_rng(0), margin=5)
     assert lengths.min() == 45 and lengths.max() == 55 and (starts + lengths[:, None] <= 60).all()
     covered = crop_mask(starts, lengths, 60).numpy()[:, 0]  # (N, S) left side
     # SURF-sized crops keep most of the labeled window [5, 55) and often its last step (issue 11: 94 %, 60 %).
     assert covered[:, 5:55].mean() > 0.9 and 0.5 < covered[:, 54].mean() < 0.7
-    aligned, _ = crop_params((2000,), 60, replace(cfg, semi_crop_aligned=True), np.random.default_rng(0), margin=5)
-    np.testing.assert_array_equal(aligned[:, 0], aligned[:, 1])
+    aligned, _ = crop_params((2000,), 60, SemiConfig(), np.random.default_rng(0), margin=5)
+    np.testing.assert_array_equal(aligned[:, 0], aligned[:, 1])  # the default: one start per pair
 
 
 def test_fit_runs_exactly_the_given_updates():
