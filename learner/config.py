@@ -128,7 +128,8 @@ class SemiConfig:
     """Amplitude scaling upper end: STRAPPER §5.2."""
     semi_crop_aligned: bool = True
     """One crop start for both sides of a pair; SURF draws one per side (False). Chosen on the validation
-    pools: surf +0.145 / +0.074 on button-press at 50 / 200 labels, ties elsewhere (docs/benchmarks.md)."""
+    pools: +0.03 to +0.15 on button-press at 50 labels for surf/cr/fixmatch/ns, strapper a tie, walker
+    within ±0.009 (docs/benchmarks.md, ablation)."""
     semi_peer_alpha: float = 1.0
     """α of the peer term: Eq. peerloss has 1 (the paper's); 0 turns STRAPPER into NS-with-crops."""
     semi_iterations: int = 1
