@@ -207,11 +207,12 @@ def fit_task(source: Source, method: str, n: int, seed: int, cfg: BenchConfig, t
     torch.manual_seed(seed)
     n_unl = unlabeled_ratio_for(n, cfg.semi) * n
     split = _split(source, n, n_unl, seed, cfg)
-    y = make_teacher(teacher, seed).label(split.labeled.window(split.margin))
+    labeled = split.labeled.window(split.margin)
+    y = make_teacher(teacher, seed).label(labeled)
     y_test = ScriptedTeacher(TeacherConfig(), seed).label(split.test.window(split.margin))
     # How right the labels were (a noisy teacher's actual noise): 1 - |y - oracle| over the labels given.
     given = ~np.isnan(y)
-    y_true = ScriptedTeacher(TeacherConfig(), seed).label(split.labeled.window(split.margin))
+    y_true = ScriptedTeacher(TeacherConfig(), seed).label(labeled)
     label_accuracy = float(1 - np.abs(y[given] - y_true[given]).mean()) if given.any() else math.nan
     obs_dim, act_dim = split.labeled.left.obs.shape[-1], split.labeled.left.actions.shape[-1]
     model = RewardEnsemble(obs_dim, act_dim, cfg.reward, seed=seed)  # same initial weights for every method
