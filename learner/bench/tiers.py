@@ -4,7 +4,8 @@
 writes ``DIR/tier.json`` (the runs, their wall time). The tiers:
 
 - ``validation``: pebble's accuracy against updates on the validation pools (pool seed 1), which the
-  schedule in ``learner.config.REWARD_SCHEDULES`` was chosen from, and the τ / α sweeps.
+  schedule in ``learner.config.REWARD_SCHEDULES`` was chosen from; the τ / α sweeps; the crop-start
+  pair the default was chosen from, and α again with those starts.
 - ``main``: walker_walk and button-press, all seven methods, 50-1000 labels, 10 paired seeds, oracle;
   and strapper with the validation sweep's α = 0.5 on the same seeds.
 - ``ablation``: aligned crop starts (the default) for the five crop methods on the main tier's pools,
@@ -28,6 +29,7 @@ MAIN_ENVS = ("walker_walk", "button-press")
 BREADTH_ENVS = ("quadruped_walk", "window-open", "door-open", "drawer-open")
 BUDGETS = (50, 100, 200, 500, 1000)
 TEN, FIVE = tuple(range(10)), tuple(range(5))
+_CROP_METHODS = ("surf", "strapper", "cr", "fixmatch", "ns")
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,14 @@ def _validation() -> list[TierRun]:
         for alpha in (0.0, 0.1, 0.5):  # α = 1 is the τ sweep's strapper at its τ
             runs.append(TierRun(f"alpha{alpha:g}-{e}", e, ("strapper",), (50, 200), FIVE,
                                 sets={"pool_seed": 1, "semi_peer_alpha": alpha}))  # fmt: skip
+        # The crop starts (SemiConfig.semi_crop_aligned's default was chosen from this pair), then α again with
+        # the chosen starts: the sweep above ran with SURF's per-side ones. α = 1 is strapper in aligned-{e}.
+        for aligned in (False, True):
+            runs.append(TierRun(f"{'aligned' if aligned else 'independent'}-{e}", e, _CROP_METHODS, (50, 200),
+                                FIVE, sets={"pool_seed": 1}, aligned_crops=aligned))  # fmt: skip
+        for alpha in (0.0, 0.1, 0.5):
+            runs.append(TierRun(f"alpha{alpha:g}-aligned-{e}", e, ("strapper",), (50, 200), FIVE,
+                                sets={"pool_seed": 1, "semi_peer_alpha": alpha}, aligned_crops=True))  # fmt: skip
     return runs
 
 

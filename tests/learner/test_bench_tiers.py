@@ -53,5 +53,24 @@ def test_the_ablation_differs_from_the_main_tier_in_its_crops_only():
         assert a.semi.semi_crop_aligned and not b.semi.semi_crop_aligned
         assert replace(a, semi=replace(a.semi, semi_crop_aligned=False)) == b
     # The other tiers keep SURF's per-side starts, as the main tier they are compared with (and were journaled with).
-    for name in ("validation", "main", "breadth", "size"):
+    for name in ("main", "breadth", "size"):
         assert not any(tier_config(r).semi.semi_crop_aligned for r in TIERS[name])
+    # The validation tier chose the default from both, so there a run's name says which starts it has.
+    assert all(tier_config(r).semi.semi_crop_aligned == ("aligned" in r.name) for r in TIERS["validation"])
+
+
+def test_the_aligned_alpha_sweep_pairs_with_the_crop_choice():
+    from dataclasses import replace
+
+    runs = {r.name: r for r in TIERS["validation"]}
+    for env in ("walker_walk", "button-press"):
+        base, indep = runs[f"aligned-{env}"], runs[f"independent-{env}"]
+        assert "strapper" in base.methods and base.methods == indep.methods
+        assert replace(tier_config(indep), semi=replace(tier_config(indep).semi, semi_crop_aligned=True)) == \
+            tier_config(base)
+        for a in (0.0, 0.1, 0.5):
+            r = runs[f"alpha{a:g}-aligned-{env}"]
+            assert (r.methods, r.labels, r.seeds) == (("strapper",), base.labels, base.seeds)
+            cfg = tier_config(r)
+            assert cfg.semi.semi_peer_alpha == a and replace(cfg, semi=replace(cfg.semi, semi_peer_alpha=1.0)) == \
+                tier_config(base)  # α is all that differs from the α = 1 strapper of aligned-{env}
