@@ -9,7 +9,8 @@ writes ``DIR/tier.json`` (the runs, their wall time). The tiers:
 - ``main``: walker_walk and button-press, all seven methods, 50-1000 labels, 10 paired seeds, oracle;
   and strapper with the validation sweep's α = 0.5 on the same seeds.
 - ``ablation``: aligned crop starts (the default) for the five crop methods on the main tier's pools,
-  paired with the main tier, which runs SURF's independent per-side starts (the reference).
+  paired with the main tier, which runs SURF's independent per-side starts (the reference); and strapper
+  with the α those starts picked on the validation pools (0.1).
 - ``breadth``: four more envs (pebble, surf, strapper; 50/200/1000 labels; 5 seeds), and B-Pref's
   mistake (ε = 0.1) and stochastic teachers on walker_walk and button-press.
 - ``size``: the paper's reward nets (3 × 256×3, batch 128, μ = 4), pebble/surf/strapper, 5 seeds.
@@ -83,7 +84,11 @@ TIERS: dict[str, list[TierRun]] = {
                  for e in MAIN_ENVS]
     # cr, fixmatch and ns were added after surf and strapper had run: their own runs, so those journals stay valid.
     + [TierRun(f"aligned-{e}-more", e, ("cr", "fixmatch", "ns"), BUDGETS, TEN, aligned_crops=True)
-       for e in MAIN_ENVS],
+       for e in MAIN_ENVS]
+    # α = 0.1 is the validation tier's pick with aligned starts (alpha*-aligned-*); the paper's α = 1 stays the
+    # default (the issue fixes it), so the pick is reported on the test pools as its own row, paired with the above.
+    + [TierRun(f"aligned-{e}-alpha0.1", e, ("strapper",), BUDGETS, TEN, sets={"semi_peer_alpha": 0.1},
+               aligned_crops=True) for e in MAIN_ENVS],
     "breadth": [TierRun(f"breadth-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE)
                 for e in BREADTH_ENVS]
     + [TierRun(f"{t.split(':')[0]}-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE, teacher=t)

@@ -51,7 +51,10 @@ def test_the_ablation_differs_from_the_main_tier_in_its_crops_only():
         assert set(r.methods) <= set(twin.methods) and r.seeds == twin.seeds and r.labels == twin.labels
         a, b = tier_config(r), tier_config(twin)
         assert a.semi.semi_crop_aligned and not b.semi.semi_crop_aligned
-        assert replace(a, semi=replace(a.semi, semi_crop_aligned=False)) == b
+        assert set(r.sets) <= {"semi_peer_alpha"}  # the one knob an ablation row may add: the validation's α pick
+        unset = replace(a.semi, semi_crop_aligned=False, semi_peer_alpha=b.semi.semi_peer_alpha)
+        assert replace(a, semi=unset) == b
+        assert a.semi.semi_peer_alpha == r.sets.get("semi_peer_alpha", b.semi.semi_peer_alpha)
     # The other tiers keep SURF's per-side starts, as the main tier they are compared with (and were journaled with).
     for name in ("main", "breadth", "size"):
         assert not any(tier_config(r).semi.semi_crop_aligned for r in TIERS[name])
