@@ -41,7 +41,7 @@ def test_unknown_tier_is_refused(tmp_path):
         run_tier("huge", tmp_path)
 
 
-def test_the_ablation_differs_from_the_main_tier_in_its_crops_only():
+def test_the_ablation_differs_from_the_main_tier_in_its_crops_and_alpha_pick_only():
     from dataclasses import replace
 
     main = {r.env: r for r in TIERS["main"] if not r.sets}
