@@ -195,7 +195,9 @@ def _scripted_policies(env_name: str) -> list[tuple[str, Policy]]:
     def full(o: np.ndarray) -> np.ndarray:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "Constant(s) may be too high": the env clips anyway
-            return np.clip(pol.get_action(o), -1, 1)
+            # A copy: some policies edit the observation in place (door-open shifts the handle's x by
+            # -0.05), which would corrupt the stored segment and break the twins' replay check.
+            return np.clip(pol.get_action(o.copy()), -1, 1)
 
     return [("scripted", full), ("scripted_slow", lambda o: 0.3 * full(o))]
 

@@ -251,6 +251,22 @@ def test_walker_twins_branch_from_a_sac_rollout():
         assert not np.array_equal(p.obs[o, b + 1 :], p.obs[t, b + 1 :])
 
 
+def test_scripted_rollouts_replay_exactly_on_every_meta_world_env():
+    # door-open's scripted policy edits its observation in place; a stored rollout must still be what the
+    # env returned, or a twin's replay (and the reward model's inputs) would not match it.
+    from learner.bench.pool import _scripted_policies
+    from learner.bench.twins import branch, rollout
+    from learner.envs import ENVS, make_env
+
+    for name in [n for n, info in ENVS.items() if info.family == "metaworld"]:
+        env = make_env(name, seed=0)
+        policy = _scripted_policies(name)[0][1]
+        ep = rollout(env, policy, 40, 7, 0.1, np.random.default_rng(0))
+        assert np.array_equal(env.reset(seed=7), ep.obs[0]), name
+        twin = branch(env, ep, 7, 5, 30, 20, policy)  # raises when the replay diverges
+        assert np.array_equal(twin.obs[:20], ep.obs[5:25]), name
+
+
 def test_same_seeds_same_results_whichever_runner(pool, cache, tmp_path):
     from learner.bench.reward import run_benchmark
     from learner.bench.runner import LocalPool
