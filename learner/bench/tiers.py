@@ -11,8 +11,9 @@ writes ``DIR/tier.json`` (the runs, their wall time). The tiers:
 - ``ablation``: aligned crop starts (the default) for the five crop methods on the main tier's pools,
   paired with the main tier, which runs SURF's independent per-side starts (the reference); and strapper
   with the α those starts picked on the validation pools (0.1).
-- ``breadth``: four more envs (pebble, surf, strapper; 50/200/1000 labels; 5 seeds), and B-Pref's
-  mistake (ε = 0.1) and stochastic teachers on walker_walk and button-press.
+- ``breadth``: four more envs (pebble, surf, strapper; 50/200/1000 labels; 5 seeds), surf and strapper
+  there again with the ablation's picks (aligned starts, α = 0.1), and B-Pref's mistake (ε = 0.1) and
+  stochastic teachers on walker_walk and button-press.
 - ``size``: the paper's reward nets (3 × 256×3, batch 128, μ = 4), pebble/surf/strapper, 5 seeds.
 """
 
@@ -91,6 +92,10 @@ TIERS: dict[str, list[TierRun]] = {
                aligned_crops=True) for e in MAIN_ENVS],
     "breadth": [TierRun(f"breadth-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE)
                 for e in BREADTH_ENVS]
+    # The ablation's picks (aligned starts; α = 0.1), chosen on walker's and button-press's validation pools, on
+    # envs they were not chosen on: paired with the row above (same seeds, splits and pebble).
+    + [TierRun(f"breadth-{e}-tuned", e, ("surf", "strapper"), (50, 200, 1000), FIVE,
+               sets={"semi_peer_alpha": 0.1}, aligned_crops=True) for e in BREADTH_ENVS]
     + [TierRun(f"{t.split(':')[0]}-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE, teacher=t)
        for t in ("mistake:eps=0.1", "stochastic") for e in MAIN_ENVS],
     "size": [TierRun(f"paper-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE, paper=True)

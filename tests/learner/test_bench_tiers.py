@@ -55,9 +55,20 @@ def test_the_ablation_differs_from_the_main_tier_in_its_crops_and_alpha_pick_onl
         unset = replace(a.semi, semi_crop_aligned=False, semi_peer_alpha=b.semi.semi_peer_alpha)
         assert replace(a, semi=unset) == b
         assert a.semi.semi_peer_alpha == r.sets.get("semi_peer_alpha", b.semi.semi_peer_alpha)
-    # The other tiers keep SURF's per-side starts, as the main tier they are compared with (and were journaled with).
+    # The other tiers keep SURF's per-side starts, as the main tier they are compared with (and were journaled with),
+    # but for breadth's "-tuned" rows, which differ from their breadth row in the ablation's two picks only.
     for name in ("main", "breadth", "size"):
-        assert not any(tier_config(r).semi.semi_crop_aligned for r in TIERS[name])
+        assert not any(tier_config(r).semi.semi_crop_aligned for r in TIERS[name] if not r.name.endswith("-tuned"))
+    breadth = {r.name: r for r in TIERS["breadth"]}
+    tuned = [r for r in TIERS["breadth"] if r.name.endswith("-tuned")]
+    assert {r.env for r in tuned} == {r.env for r in TIERS["breadth"] if r.name.startswith("breadth-")}
+    for r in tuned:
+        twin = breadth[r.name.removesuffix("-tuned")]
+        assert set(r.methods) < set(twin.methods) and (r.seeds, r.labels, r.teacher) == (twin.seeds, twin.labels,
+                                                                                       twin.teacher)  # fmt: skip
+        a, b = tier_config(r), tier_config(twin)
+        assert (a.semi.semi_crop_aligned, a.semi.semi_peer_alpha) == (True, 0.1)
+        assert replace(a, semi=replace(a.semi, semi_crop_aligned=False, semi_peer_alpha=b.semi.semi_peer_alpha)) == b
     # The validation tier chose the default from both, so there a run's name says which starts it has.
     assert all(tier_config(r).semi.semi_crop_aligned == ("aligned" in r.name) for r in TIERS["validation"])
 
