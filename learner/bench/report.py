@@ -241,6 +241,12 @@ def plot_updates(curve: list[dict], path: Path, title: str = "") -> None:
         if sched:
             ax.axvline(np.median(sched), color=line.get_color(), lw=0.8, alpha=0.5)
     ax.set_xscale("log")
+    # Plain numbers at 1, 2, 5 × 10^k: log axes' default minor labels (2×10², 3×10², ...) run into each other.
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:,.0f}"))
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("minibatch updates per fit (vertical lines: the schedule)")
     ax.set_ylabel("pebble accuracy (solid held-out, dashed train)")
     ax.grid(alpha=0.3)
