@@ -155,8 +155,9 @@ def write_outputs(rows: list[dict], curve: list[dict], out: Path, title: str = "
     half = half_labels_table(rows)
     if half:
         parts += ["## With half the labels: each method at N against pebble at 2N", "",
-                  "worse: the CI is below 0, the method needs more than half of pebble's labels; tie: it matches "
-                  "pebble with twice the labels (within the noise); beats: better than pebble with twice the labels.",
+                  "Where the run has no 2N budget, the next one above it (each column names pebble's). "
+                  "worse: the CI is below 0, the method needs more than pebble's labels there; tie: it matches "
+                  "pebble with those labels (within the noise); beats: better than pebble with them.",
                   "", half, ""]  # fmt: skip
     if curve:
         parts += ["## Self-training against pebble given as much training", "", fairness_table(rows, curve), ""]
