@@ -48,6 +48,10 @@ BUILDER_VERSIONS = {
 }
 
 
+#: Base episodes in a row without a twin after which a goal seed gets no more (it stays in the pool's segments).
+BARREN_EPISODES = 25
+
+
 def builder_version(env_name: str) -> int:
     """The builder version of ``env_name``'s family."""
     return BUILDER_VERSIONS[ENVS[env_name].family]
@@ -248,10 +252,18 @@ def build_pool(env_name: str, seed: int = 0, cfg: PoolConfig = PoolConfig(), pro
     hand_gaps: list[float] = []
     tries, made_here, g = 0, cfg.twins_per_episode, -1
     per_goal = np.zeros(len(envs), int)  # twins kept per goal seed: a held-out goal gets its share
+    # Base episodes in a row that gave a Meta-World goal no twin: a goal the policy never solves (door-open's
+    # goal seed 6) would otherwise stay the one with fewest twins and take every try left.
+    barren, twins_before = np.zeros(len(envs), int), 0
     while len(trap_pairs) < cfg.trap_twins and tries < 20 * cfg.trap_twins:
         tries += 1
         if made_here >= cfg.twins_per_episode:  # a fresh base episode, from the goal seed with fewest twins
-            g = int(np.argmin(per_goal))
+            if metaworld and g >= 0:  # DMC has one env: its tries run out as before
+                barren[g] = 0 if len(trap_pairs) > twins_before else barren[g] + 1
+            if (barren >= BARREN_EPISODES).all():
+                break
+            g = int(np.argmin(np.where(barren >= BARREN_EPISODES, np.iinfo(int).max, per_goal)))
+            twins_before = len(trap_pairs)
             ep_seed = int(rng.integers(2**31))
             ep = rollout(envs[g], best_pol, cfg.episode_steps, ep_seed, cfg.trap_noise, rng,
                          after_success=s if metaworld else None)  # fmt: skip

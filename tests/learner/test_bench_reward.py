@@ -267,6 +267,19 @@ def test_scripted_rollouts_replay_exactly_on_every_meta_world_env():
         assert np.array_equal(twin.obs[:20], ep.obs[5:25]), name
 
 
+@pytest.mark.slow
+def test_a_goal_the_policy_never_solves_does_not_starve_the_twins():
+    # door-open's scripted policy never opens the door of goal seed 6: before, that goal stayed the one with
+    # fewest twins and took every try left (11 twins of 1,200 on the full pool).
+    from learner.bench.pool import BARREN_EPISODES
+
+    cfg = PoolConfig(env_seeds=7, episodes_per_behaviour=1, noise_levels=(0.0,), trap_twins=8)
+    p = build_pool("door-open", 0, cfg)
+    groups = p.group[p.trap_pairs[:, 0]]
+    assert len(p.trap_pairs) == 8 and 6 not in groups and set(groups) == set(range(6))
+    assert p.meta["trap_checks"]["tries"] > 4 * BARREN_EPISODES  # goal 6 was tried, then left
+
+
 def test_same_seeds_same_results_whichever_runner(pool, cache, tmp_path):
     from learner.bench.reward import run_benchmark
     from learner.bench.runner import LocalPool
