@@ -59,6 +59,13 @@ def test_the_ablation_differs_from_the_main_tier_in_its_crops_and_alpha_pick_onl
     # but for breadth's "-tuned" rows, which differ from their breadth row in the ablation's two picks only.
     for name in ("main", "breadth", "size"):
         assert not any(tier_config(r).semi.semi_crop_aligned for r in TIERS[name] if not r.name.endswith("-tuned"))
+    # The validation tier chose the default from both, so there a run's name says which starts it has.
+    assert all(tier_config(r).semi.semi_crop_aligned == ("aligned" in r.name) for r in TIERS["validation"])
+
+
+def test_breadth_tuned_rows_differ_from_their_breadth_row_in_the_two_picks_only():
+    from dataclasses import replace
+
     breadth = {r.name: r for r in TIERS["breadth"]}
     tuned = [r for r in TIERS["breadth"] if r.name.endswith("-tuned")]
     assert {r.env for r in tuned} == {r.env for r in TIERS["breadth"] if r.name.startswith("breadth-")}
@@ -69,8 +76,6 @@ def test_the_ablation_differs_from_the_main_tier_in_its_crops_and_alpha_pick_onl
         a, b = tier_config(r), tier_config(twin)
         assert (a.semi.semi_crop_aligned, a.semi.semi_peer_alpha) == (True, 0.1)
         assert replace(a, semi=replace(a.semi, semi_crop_aligned=False, semi_peer_alpha=b.semi.semi_peer_alpha)) == b
-    # The validation tier chose the default from both, so there a run's name says which starts it has.
-    assert all(tier_config(r).semi.semi_crop_aligned == ("aligned" in r.name) for r in TIERS["validation"])
 
 
 def test_the_aligned_alpha_sweep_pairs_with_the_crop_choice():
