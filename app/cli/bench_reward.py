@@ -81,7 +81,9 @@ def _apply_sets(cfg, overrides):
               help="Override a BenchConfig, RewardConfig or SemiConfig field, e.g. semi_threshold=0.95.")
 @click.option("--tier", type=click.Choice(["validation", "main", "ablation", "breadth", "size"]), default=None,
               help="Run a whole tier of docs/benchmarks.md into --out/<run>/ (ignores the run options above but "
-                   "--labels, which then fits only those budgets now: a slice).")
+                   "--labels, which then fits only those budgets now: a slice). A run without pebble (the "
+                   "ablation's) is compared with the pebble of the run it names, read from its journal in "
+                   "--out/<run> or, for another tier's, --out/../<tier>/<run>: give tiers sibling folders.")
 @click.option("--only", default="", help="With --tier: comma-separated run names to do (default all).")
 @click.option("--report-only", is_flag=True,
               help="Fit nothing: write the tables from the fits already journaled in --out (a stopped sweep so far).")

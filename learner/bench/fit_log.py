@@ -73,3 +73,18 @@ class FitLog:
             f.write(json.dumps({"key": list(key), "result": result}, default=_plain) + "\n")
             f.flush()
             os.fsync(f.fileno())
+
+
+def read_journal(out: str | Path) -> list[dict]:
+    """The results of every fit journaled in ``out/fits.jsonl`` (none if there is no journal), unchecked:
+    for reading another run's fits (a baseline), whose fingerprint is not this run's."""
+    path = Path(out) / JOURNAL
+    if not path.exists():
+        return []
+    results = []
+    for line in path.read_text().splitlines()[1:]:
+        try:
+            results.append(json.loads(line)["result"])
+        except json.JSONDecodeError:  # a torn last line
+            continue
+    return results

@@ -4,7 +4,8 @@
 bootstrap 95 % CI (``learner/bench/stats.py``); what each method did (distinct pseudo-labels kept,
 their accuracy against the oracle, train accuracy, updates, seconds); and the two fairness checks of
 self-training against pebble: pebble given the same number of updates (twice the schedule: teacher +
-student) and pebble given the same wall-clock time (read off its accuracy-vs-updates curve).
+student) and pebble given the same wall-clock time (read off its accuracy-vs-updates curve). A run
+without pebble of its own (an ablation row) is reported against another run's pebble (a ``Baseline``).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import io
 import json
 import math
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +27,36 @@ COLUMNS = ("method", "labels", "seed", "accuracy", "trap_accuracy", "random_accu
            "fit_s", "test_pairs", "test_traps", "near_duplicates_dropped", "teacher", "label_accuracy")  # fmt: skip
 CURVE_COLUMNS = ("labels", "seed", "factor", "updates", "fit_s", "train_accuracy", "accuracy", "trap_accuracy")
 SELF_TRAINING = ("ns", "strapper")
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """Another run's pebble fits, on the same pool, split and seeds, that a run without pebble pairs with."""
+
+    name: str
+    where: str
+    rows: list[dict] = field(default_factory=list)
+    curve: list[dict] = field(default_factory=list)
+
+    def join(self, rows: list[dict]) -> tuple[list[dict], list[dict], str]:
+        """(pebble rows, pebble curve points, a note for the table) for the budgets and seeds of ``rows``.
+        A seed whose held-out set differs in size from this run's is not paired (another split)."""
+        mine = {(r["labels"], r["seed"]): (r.get("test_pairs"), r.get("test_traps")) for r in rows}
+        base = [r for r in self.rows if r["method"] == "pebble" and (r["labels"], r["seed"]) in mine]
+        bad = sorted({(r["labels"], r["seed"]) for r in base
+                      if (r.get("test_pairs"), r.get("test_traps")) != mine[(r["labels"], r["seed"])]})  # fmt: skip
+        base = [r for r in base if (r["labels"], r["seed"]) not in bad]
+        keep = {(r["labels"], r["seed"]) for r in base}
+        curve = [c for c in self.curve if (c["labels"], c["seed"]) in keep]
+        note = (f"pebble: the fits of run `{self.name}` ({len(base)} of its journal in {self.where}: the same "
+                "pool, split, seeds and reward schedule), paired with this run's seed by seed; its seconds were "
+                "measured in that run's sitting.")  # fmt: skip
+        if not base:
+            note = f"No pebble to pair with: run `{self.name}` has no fits for these budgets and seeds in {self.where}."
+        if bad:
+            where = ", ".join(f"{n} labels seed {s}" for n, s in bad)
+            note += f" Not paired (its held-out set differs from this run's): {where}."
+        return base, curve, note
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -124,17 +156,24 @@ def half_labels_table(rows: list[dict]) -> str:
 
 
 def write_outputs(rows: list[dict], curve: list[dict], out: Path, title: str = "", config: dict | None = None,
-                  failures: list[str] | None = None) -> None:  # fmt: skip
-    """Every output file, each written atomically."""
+                  failures: list[str] | None = None, baseline: Baseline | None = None) -> None:  # fmt: skip
+    """Every output file, each written atomically. ``baseline``: the pebble the tables and plots compare with
+    when the run has none of its own (results.csv and curve.csv keep this run's fits only)."""
     atomic_write_text(out / "results.csv", _csv(rows, COLUMNS))
     atomic_write_text(out / "curve.csv", _csv(curve, CURVE_COLUMNS))
     if config is not None:
         atomic_write_text(out / "config.json", json.dumps(config, indent=2, default=str))
+    own_curve, note = curve, ""
+    if baseline is not None:
+        base_rows, base_curve, note = baseline.join(rows)
+        rows, curve = base_rows + rows, base_curve + curve
     seeds = sorted({r["seed"] for r in rows})
     parts = [f"# Reward benchmark — {title}", "",
              f"Seeds {', '.join(map(str, seeds))} (paired: the same split, labels and initial weights per seed). "
              "Cells: mean over seeds; Δ = paired difference to pebble with its bootstrap 95 % CI, **bold** when "
              "the CI is above 0, ▼ when below; otherwise a tie.", ""]  # fmt: skip
+    if note:
+        parts += [note, ""]
     for key, name in (("accuracy", "Preference accuracy (held-out)"), ("trap_accuracy", "Accuracy on trap twins"),
                       ("spearman", "Spearman ρ, predicted vs true segment return")):  # fmt: skip
         parts += [f"## {name}", "", markdown_table(rows, key), ""]
@@ -165,8 +204,8 @@ def write_outputs(rows: list[dict], curve: list[dict], out: Path, title: str = "
         parts += ["## Failed fits", "", *[f"- {f}" for f in failures], ""]
     atomic_write_text(out / "table.md", "\n".join(parts))
     plot_accuracy(rows, out / "accuracy.png", title)
-    if curve:
-        plot_updates(curve, out / "updates.png", title)
+    if own_curve:  # a baseline's curve is plotted in its own run
+        plot_updates(own_curve, out / "updates.png", title)
 
 
 def _min_table(rows: list[dict]) -> str:

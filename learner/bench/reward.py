@@ -28,6 +28,7 @@ import torch
 from learner.bench.fit_log import FitLog, fingerprint
 from learner.bench.pairs_jsonl import read_pairs
 from learner.bench.pool import PoolConfig, default_config, get_pool
+from learner.bench.report import Baseline, write_outputs
 from learner.bench.runner import Runner, make_runner
 from learner.bench.split import Split, file_split, pool_split
 from learner.bench.task import Shared
@@ -248,14 +249,15 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
                   cfg: BenchConfig = BenchConfig(), pool_file: str | Path | None = None, teacher: str = "oracle",
                   cache_dir: str | Path | None = None, show_progress: bool = True,
                   runner: Runner | None = None, report_only: bool = False,
-                  fit_labels: Collection[int] | None = None) -> list[dict]:  # fmt: skip
-    """Every method × budget × seed through ``runner``; writes the report (``learner/bench/report.py``).
+                  fit_labels: Collection[int] | None = None,
+                  baseline: Baseline | None = None) -> list[dict]:  # fmt: skip
+    """Every method × budget × seed through ``runner``; writes the report (``learner/bench/report.py``;
+    ``baseline``: another run's pebble it compares with, for a run without pebble).
     Each finished fit is journaled in ``out/fits.jsonl``: the same call again runs only the missing ones;
     ``report_only`` runs none and reports what the journal holds; ``fit_labels`` fits only those budgets
     now (a slice of a long sweep) while the report still covers every budget in the journal."""
     from tqdm import tqdm
 
-    from learner.bench.report import write_outputs
 
     bad = [m for m in methods if m not in METHODS]
     if bad:
@@ -315,7 +317,7 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
     missing = len(keys) - len(rows) - len(failures)
     partial = f" — partial: {len(rows)} of {len(keys)} fits" if missing else ""
     write_outputs(rows, curve, out, title=f"{env}: {about}, teacher {teacher}{partial}", config=asdict(cfg),
-                  failures=failures)
+                  failures=failures, baseline=baseline)
     if failures:
         raise RuntimeError(f"{len(failures)} of {len(tasks)} fits failed (the rest are in {out}); first: {failures[0]}")
     return rows

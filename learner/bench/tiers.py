@@ -24,6 +24,8 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from learner.bench.fit_log import read_journal
+from learner.bench.report import Baseline
 from learner.bench.reward import DEFAULT_METHODS, BenchConfig, paper_config, run_benchmark
 from learner.bench.runner import Runner
 
@@ -50,6 +52,9 @@ class TierRun:
     aligned_crops: bool = False
     """Crop starts: SURF's, one per side (False: the reference the paper's comparison runs, and what every
     tier but the ablation was journaled with), or one per pair (PrefLab's default, chosen on the validation pools)."""
+    pebble_from: str = ""
+    """``tier/run`` whose pebble a run without one is reported against (same env, pool, seeds, reward config),
+    read from that run's journal: ``OUT/run`` in this tier, or ``OUT/../tier/run`` (tiers' outputs are siblings)."""
 
 
 def _validation() -> list[TierRun]:
@@ -79,23 +84,24 @@ TIERS: dict[str, list[TierRun]] = {
     "main": [TierRun(f"main-{e}", e, DEFAULT_METHODS, BUDGETS, TEN) for e in MAIN_ENVS]
     # α = 0.5 won the validation sweep (button-press, 50 labels: +0.055 over α = 1); the paper's α = 1 stays
     # the default, so the tuned value is its own row, on the same seeds (paired with the table above).
-    + [TierRun(f"main-{e}-alpha0.5", e, ("strapper",), BUDGETS, TEN, sets={"semi_peer_alpha": 0.5})
-       for e in MAIN_ENVS],
-    "ablation": [TierRun(f"aligned-{e}", e, ("surf", "strapper"), BUDGETS, TEN, aligned_crops=True)
-                 for e in MAIN_ENVS]
+    + [TierRun(f"main-{e}-alpha0.5", e, ("strapper",), BUDGETS, TEN, sets={"semi_peer_alpha": 0.5},
+               pebble_from=f"main/main-{e}") for e in MAIN_ENVS],
+    "ablation": [TierRun(f"aligned-{e}", e, ("surf", "strapper"), BUDGETS, TEN, aligned_crops=True,
+                         pebble_from=f"main/main-{e}") for e in MAIN_ENVS]
     # cr, fixmatch and ns were added after surf and strapper had run: their own runs, so those journals stay valid.
-    + [TierRun(f"aligned-{e}-more", e, ("cr", "fixmatch", "ns"), BUDGETS, TEN, aligned_crops=True)
-       for e in MAIN_ENVS]
+    + [TierRun(f"aligned-{e}-more", e, ("cr", "fixmatch", "ns"), BUDGETS, TEN, aligned_crops=True,
+               pebble_from=f"main/main-{e}") for e in MAIN_ENVS]
     # α = 0.1 is the validation tier's pick with aligned starts (alpha*-aligned-*); the paper's α = 1 stays the
     # default (the issue fixes it), so the pick is reported on the test pools as its own row, paired with the above.
     + [TierRun(f"aligned-{e}-alpha0.1", e, ("strapper",), BUDGETS, TEN, sets={"semi_peer_alpha": 0.1},
-               aligned_crops=True) for e in MAIN_ENVS],
+               aligned_crops=True, pebble_from=f"main/main-{e}") for e in MAIN_ENVS],
     "breadth": [TierRun(f"breadth-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE)
                 for e in BREADTH_ENVS]
     # The ablation's picks (aligned starts; α = 0.1), chosen on walker's and button-press's validation pools, on
     # envs they were not chosen on: paired with the row above (same seeds, splits and pebble).
     + [TierRun(f"breadth-{e}-tuned", e, ("surf", "strapper"), (50, 200, 1000), FIVE,
-               sets={"semi_peer_alpha": 0.1}, aligned_crops=True) for e in BREADTH_ENVS]
+               sets={"semi_peer_alpha": 0.1}, aligned_crops=True, pebble_from=f"breadth/breadth-{e}")
+       for e in BREADTH_ENVS]
     + [TierRun(f"{t.split(':')[0]}-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE, teacher=t)
        for t in ("mistake:eps=0.1", "stochastic") for e in MAIN_ENVS],
     "size": [TierRun(f"paper-{e}", e, ("pebble", "surf", "strapper"), (50, 200, 1000), FIVE, paper=True)
@@ -117,6 +123,16 @@ def tier_config(run: TierRun) -> BenchConfig:
     return cfg
 
 
+def baseline_of(run: TierRun, tier: str, out: Path) -> Baseline | None:
+    """The pebble fits ``run`` is reported against (``run.pebble_from``), from that run's journal."""
+    if not run.pebble_from:
+        return None
+    base_tier, base_run = run.pebble_from.split("/")
+    where = (out if base_tier == tier else out.parent / base_tier) / base_run
+    results = read_journal(where)
+    return Baseline(base_run, str(where), [r["row"] for r in results], [c for r in results for c in r["curve"]])
+
+
 def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir: str | Path | None = None,
              only: tuple[str, ...] = (), report_only: bool = False,
              labels: tuple[int, ...] = ()) -> list[dict]:  # fmt: skip
@@ -136,7 +152,8 @@ def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir
         t0 = time.perf_counter()
         rows = run_benchmark(run.env, list(run.labels), list(run.methods), list(run.seeds), out / run.name,
                              tier_config(run), teacher=run.teacher, cache_dir=cache_dir, runner=runner,
-                             report_only=report_only, fit_labels=labels or None)  # fmt: skip
+                             report_only=report_only, fit_labels=labels or None,
+                             baseline=baseline_of(run, name, out))  # fmt: skip
         if report_only:  # the log keeps the wall time of the runs that fitted
             done.append({"name": run.name, "fits": len(rows), "wall_s": round(time.perf_counter() - t0, 1)})
             continue

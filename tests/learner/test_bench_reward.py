@@ -350,3 +350,26 @@ def test_a_slice_fits_only_its_budgets_and_reports_the_whole_journal(pool, cache
     assert second.keys == [(10, 0, "pebble"), (10, 1, "pebble")]
     assert sorted((r["labels"], r["seed"]) for r in rows) == [(10, 0), (10, 1), (20, 0), (20, 1)]
     assert "partial" not in (tmp_path / "table.md").read_text()
+
+
+def test_a_run_without_pebble_is_reported_against_another_runs_pebble(pool, cache, tmp_path):
+    from learner.bench.fit_log import read_journal
+    from learner.bench.report import Baseline
+    from learner.bench.reward import run_benchmark
+    from learner.bench.stats import paired_ci
+
+    def sweep(method, out, baseline=None):
+        return run_benchmark(ENV, [10], [method], [0, 1], tmp_path / out, QUICK, cache_dir=cache, show_progress=False,
+                             runner=Serial(), baseline=baseline)  # fmt: skip
+
+    base = sweep("pebble", "base")
+    journal = read_journal(tmp_path / "base")
+    rows = sweep("surf", "abl", Baseline("base", "b", [r["row"] for r in journal],
+                                         [c for r in journal for c in r["curve"]]))  # fmt: skip
+    assert [r["method"] for r in _rows(tmp_path / "abl" / "results.csv")] == ["surf", "surf"]  # its own fits only
+    lines = (tmp_path / "abl" / "table.md").read_text().splitlines()
+    assert "pebble: the fits of run `base` (2 of its journal in b" in "\n".join(lines)
+    acc = lambda rs: np.array([r["accuracy"] for r in sorted(rs, key=lambda r: r["seed"])])  # noqa: E731
+    assert next(x for x in lines if x.startswith("| pebble |")) == f"| pebble | {acc(base).mean():.3f} |"
+    d, lo, hi = paired_ci(acc(rows), acc(base))
+    assert f"Δ {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" in next(x for x in lines if x.startswith("| surf |"))

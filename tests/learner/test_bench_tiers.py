@@ -93,3 +93,36 @@ def test_the_aligned_alpha_sweep_pairs_with_the_crop_choice():
             cfg = tier_config(r)
             assert cfg.semi.semi_peer_alpha == a and replace(cfg, semi=replace(cfg.semi, semi_peer_alpha=1.0)) == \
                 tier_config(base)  # α is all that differs from the α = 1 strapper of aligned-{env}
+
+
+def test_every_oracle_run_without_pebble_is_reported_against_a_pebble_it_pairs_with():
+    from dataclasses import replace
+
+    for tier, runs in TIERS.items():
+        for r in runs:
+            if "pebble" in r.methods or tier == "validation":  # the validation sweeps compare their values
+                assert not r.pebble_from
+                continue
+            base_tier, base_name = r.pebble_from.split("/")
+            base = next(b for b in TIERS[base_tier] if b.name == base_name)
+            assert "pebble" in base.methods and (base.env, base.teacher) == (r.env, r.teacher)
+            assert set(r.seeds) <= set(base.seeds) and set(r.labels) <= set(base.labels)
+            a, b = tier_config(r), tier_config(base)
+            # Pool, split and reward schedule equal; they differ in crop starts and α, which pebble does not read.
+            assert replace(a, semi=replace(a.semi, semi_crop_aligned=b.semi.semi_crop_aligned,
+                                           semi_peer_alpha=b.semi.semi_peer_alpha)) == b  # fmt: skip
+
+
+def test_a_baseline_is_read_from_the_named_runs_journal_beside_this_tier(tmp_path):
+    from learner.bench.fit_log import FitLog
+    from learner.bench.tiers import baseline_of
+
+    run = next(r for r in TIERS["ablation"] if r.pebble_from == "main/main-walker_walk")
+    assert baseline_of(run, "ablation", tmp_path / "ablation").rows == []  # nothing there yet: no rows
+    (tmp_path / "main" / "main-walker_walk").mkdir(parents=True)
+    log = FitLog(tmp_path / "main" / "main-walker_walk", "print")
+    row = {"method": "pebble", "labels": 50, "seed": 0, "accuracy": 0.9}
+    log.add((50, 0, "pebble"), {"row": row, "curve": [{"labels": 50, "seed": 0, "factor": 1.0}]})
+    got = baseline_of(run, "ablation", tmp_path / "ablation")
+    assert (got.name, got.rows, len(got.curve)) == ("main-walker_walk", [row], 1)
+    assert baseline_of(next(r for r in TIERS["main"] if r.name == "main-walker_walk"), "main", tmp_path) is None
