@@ -39,6 +39,18 @@ def fingerprint(arrays: list[np.ndarray] | None, file: str | Path | None, settin
     return h.hexdigest()
 
 
+def _records(lines: list[str]) -> dict[Hashable, dict]:
+    """(labels, seed, method) -> result of each journal line after the fingerprint."""
+    done: dict[Hashable, dict] = {}
+    for line in lines:
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:  # the last line of a killed write: that fit runs again
+            continue
+        done[tuple(rec["key"])] = rec["result"]
+    return done
+
+
 class FitLog:
     """Append-only journal of finished fits in ``out/fits.jsonl``, keyed by (labels, seed, method)."""
 
@@ -52,12 +64,7 @@ class FitLog:
             if head.get("fingerprint") != print_:
                 raise ValueError(f"{self.path} holds fits of another pool, config or teacher "
                                  "(fingerprints differ); move it away or use another --out")  # fmt: skip
-            for line in lines[1:]:
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:  # the last line of a killed write: that fit runs again
-                    continue
-                self.done[tuple(rec["key"])] = rec["result"]
+            self.done = _records(lines[1:])
             self._rewrite(head)  # drops a torn last line before anything is appended after it
         else:
             self._rewrite({"fingerprint": print_})
@@ -79,12 +86,6 @@ def read_journal(out: str | Path) -> list[dict]:
     """The results of every fit journaled in ``out/fits.jsonl`` (none if there is no journal), unchecked:
     for reading another run's fits (a baseline), whose fingerprint is not this run's."""
     path = Path(out) / JOURNAL
-    if not path.exists():
+    if not path.exists() or not path.stat().st_size:
         return []
-    results = []
-    for line in path.read_text().splitlines()[1:]:
-        try:
-            results.append(json.loads(line)["result"])
-        except json.JSONDecodeError:  # a torn last line
-            continue
-    return results
+    return list(_records(path.read_text().splitlines()[1:]).values())

@@ -258,7 +258,6 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
     now (a slice of a long sweep) while the report still covers every budget in the journal."""
     from tqdm import tqdm
 
-
     bad = [m for m in methods if m not in METHODS]
     if bad:
         raise ValueError(f"unknown method {bad[0]!r}; valid: {', '.join(sorted(METHODS))}")
