@@ -23,7 +23,6 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
     """The app for ``settings`` (a ``Settings``, a dict of overrides, or None: from the environment)."""
     if not isinstance(settings, Settings):
         settings = Settings.from_env(**(settings or {}))
-    explicit_secret = bool(settings.secret_key)
     settings = settings.resolved()
     app = Flask(
         __name__,
@@ -33,7 +32,6 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
     )
     app.config.update(
         PREFLAB=settings,
-        SECRET_KEY=settings.secret_key,
         SESSION_COOKIE_HTTPONLY=True,
         SESSION_COOKIE_SAMESITE="Lax",
         SESSION_COOKIE_SECURE=settings.secure_cookies,
@@ -52,10 +50,12 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
         from app.store.engine import database_clock
 
         settings = replace(settings, clock=database_clock(engine, utcnow))
-    if not explicit_secret and engine.dialect.name != "sqlite":  # web processes on several hosts
+    if not settings.secret_key:  # one key for every web process of the deployment (RELIABILITY 33)
+        from app.config import legacy_instance_secret
         from app.store.shared import shared_secret
 
-        settings = replace(settings, secret_key=shared_secret(engine))
+        legacy = legacy_instance_secret(settings.instance_path) if engine.dialect.name == "sqlite" else None
+        settings = replace(settings, secret_key=shared_secret(engine, legacy))
     app.config.update(PREFLAB=settings, SECRET_KEY=settings.secret_key)
 
     @app.before_request
@@ -67,6 +67,11 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
     app.context_processor(lambda: {"csrf_token": auth.csrf_token, "current_user": auth.current_user})
     for bp in (auth.bp, annotate.bp, research.bp, media.bp):
         app.register_blueprint(bp)
+
+    if settings.trusted_proxies:
+        from app.web.proxy import TrustedProxies
+
+        app.wsgi_app = TrustedProxies(app.wsgi_app, settings.trusted_proxies)  # type: ignore[method-assign]
 
     @app.get("/healthz")
     def healthz():
@@ -91,7 +96,9 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
         if settings.hsts_seconds > 0:
             resp.headers["Strict-Transport-Security"] = f"max-age={settings.hsts_seconds}"
         if request.path.startswith("/api/") or request.endpoint in ("auth.login", "research.export"):
-            resp.headers.setdefault("Cache-Control", "no-store")
+            resp.headers.setdefault("Cache-Control", "private, no-store")
+        if resp.mimetype == "text/html":  # pages carry the CSRF token and a person's data (RELIABILITY 40)
+            resp.headers["Cache-Control"] = "private, no-store"
         return resp
 
     return app

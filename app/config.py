@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import ipaddress
 import os
-import secrets
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
@@ -33,7 +33,8 @@ class Settings:
     media_dir: Path | None = None
     """Where rendered clips live (``MEDIA_DIR``); default ``<instance>/media``."""
     secret_key: str = ""
-    """Session signing key (``SECRET_KEY``); empty means a generated ``<instance>/secret_key`` file."""
+    """Session signing key (``SECRET_KEY``); empty means the deployment's key, generated once and kept in
+    the database, so every web process of a deployment shares it (``app.store.shared``)."""
     lease_seconds: int = 300
     """How long a pair stays reserved for the annotator it was handed to (RELIABILITY 11)."""
     labels_wanted: int = 1
@@ -59,6 +60,12 @@ class Settings:
     hsts_seconds: int = 0
     """Send ``Strict-Transport-Security: max-age=N`` (``PREFLAB_HSTS_SECONDS``; only behind HTTPS, with
     ``secure_cookies``); 0 sends none."""
+    trusted_proxies: tuple[str, ...] = ()
+    """Reverse proxies whose ``X-Forwarded-For`` names the client (``PREFLAB_TRUSTED_PROXIES``: addresses or
+    networks, comma-separated); empty: the TCP peer is the client."""
+    max_running_runs: int = 4
+    """Runs that may be running at once in the deployment, each a learner process
+    (``PREFLAB_MAX_RUNNING_RUNS``); starting one more answers 409."""
     sqlite_busy_ms: int = 20_000
     """SQLite ``busy_timeout``: how long a writer waits for the lock before "database is locked"."""
     clock: Callable[[], datetime] = field(default=utcnow, compare=False)
@@ -83,30 +90,50 @@ class Settings:
             ("lease_seconds", "PREFLAB_LEASE_SECONDS"),
             ("labels_wanted", "PREFLAB_LABELS_WANTED"),
             ("hsts_seconds", "PREFLAB_HSTS_SECONDS"),
+            ("max_running_runs", "PREFLAB_MAX_RUNNING_RUNS"),
         ):
             if env.get(var):
                 values[name] = int(env[var])
+        if env.get("PREFLAB_TRUSTED_PROXIES"):
+            values["trusted_proxies"] = parse_networks(env["PREFLAB_TRUSTED_PROXIES"])
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
 
     def resolved(self) -> Settings:
-        """Fill the derived defaults (database URL, media folder, secret key) and create folders."""
+        """Fill the derived defaults (database URL, media folder) and create the folders, private to this
+        user (RELIABILITY 39). The secret key is the database's to give (``create_app``)."""
         inst = Path(self.instance_path).resolve()
-        inst.mkdir(parents=True, exist_ok=True)
+        private_dir(inst)
         url = self.database_url or f"sqlite:///{inst / 'preflab.sqlite'}"
         media = Path(self.media_dir).resolve() if self.media_dir else inst / "media"
-        media.mkdir(parents=True, exist_ok=True)
-        key = self.secret_key or instance_secret(inst)
-        return replace(self, instance_path=inst, database_url=url, media_dir=media, secret_key=key)
+        private_dir(media)
+        return replace(self, instance_path=inst, database_url=url, media_dir=media)
 
 
-def instance_secret(instance: Path) -> str:
-    """Read ``<instance>/secret_key``, generating it (mode 0600) the first time (RELIABILITY 6)."""
-    path = instance / "secret_key"
+def parse_networks(text: str) -> tuple[str, ...]:
+    """``"127.0.0.1, 10.0.0.0/8"`` -> normalised networks; a bad entry raises ValueError naming it."""
+    out = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        try:
+            out.append(str(ipaddress.ip_network(part, strict=False)))
+        except ValueError:
+            raise ValueError(f"PREFLAB_TRUSTED_PROXIES: {part!r} is not an address or network") from None
+    return tuple(out)
+
+
+def private_dir(path: Path) -> None:
+    """Create ``path`` (and its parents) with mode 0700 where it is new; an existing folder is left as it is."""
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+
+
+def legacy_instance_secret(instance: Path) -> str | None:
+    """The ``<instance>/secret_key`` file earlier releases wrote, if any: its key becomes the database's on
+    the first start, so an upgrade logs nobody out."""
+    path = Path(instance) / "secret_key"
     try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    except FileExistsError:
-        return path.read_text().strip()
-    with os.fdopen(fd, "w") as f:
-        f.write(secrets.token_hex(32))
-    return path.read_text().strip()
+        key = path.read_text().strip()
+    except FileNotFoundError:
+        return None
+    return key or None

@@ -303,8 +303,7 @@ async function doneForNow() {
   if (status !== 200) return;
   const t = data.today;
   const pace = t.median_response_ms === null ? "" : `, median ${(t.median_response_ms / 1000).toFixed(1)} s per label`;
-  const gold = t.gold_answered ? ` Check pairs (known answer): ${Math.round(100 * t.gold_accuracy)} % of ${t.gold_answered} as expected.` : "";
-  $("summary-text").textContent = `Today: ${t.labels_today} label${t.labels_today === 1 ? "" : "s"}${pace}.${gold} Thank you!`;
+  $("summary-text").textContent = `Today: ${t.labels_today} label${t.labels_today === 1 ? "" : "s"}${pace}. Thank you!`;
   paused = true;
   for (const v of videos()) v.pause();
   $("summary").hidden = false;

@@ -126,8 +126,17 @@ class Client:
         )
         if r.status_code != 302:
             raise RuntimeError(f"login of {name} failed: {r.status_code}")
-        page = self.http.get(self.url + "/").text
-        self.csrf = re.search(r'name="csrf-token" content="([^"]+)"', page).group(1)
+        landing = self.http.get(self.url + "/")
+        self.password = password
+        if landing.url.endswith("/account/password"):  # a printed one-time password: choose one first
+            self.password = f"{password}-own"
+            token = re.search(r'name="csrf_token" value="([^"]+)"', landing.text).group(1)
+            done = self.http.post(self.url + "/account/password", data={
+                "current": password, "new": self.password, "confirm": self.password, "csrf_token": token})  # fmt: skip
+            if done.status_code != 200:
+                raise RuntimeError(f"password change of {name} failed: {done.status_code}")
+            landing = self.http.get(self.url + "/")
+        self.csrf = re.search(r'name="csrf-token" content="([^"]+)"', landing.text).group(1)
         return self
 
     def call(self, method: str, path: str, body=None):

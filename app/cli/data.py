@@ -65,9 +65,12 @@ def export_cmd(db_url: str | None, out: Path, run_id: str | None, source: str | 
 def import_cmd(file: Path, db_url: str | None) -> None:
     """Import a JSONL file: every line is checked first; nothing is written if any line is bad."""
     engine = open_db(db_url)
+    def lines():
+        with open(file, "rb") as f:  # read twice (check, then write): never the whole file in memory
+            yield from f
+
     try:
-        with open(file, "rb") as f:
-            result = import_jsonl(engine, f)
+        result = import_jsonl(engine, lines)
     except ImportFailed as exc:
         _fail(str(exc))
     click.echo(f"added {result.pairs_added} pairs and {result.labels_added} labels from {result.lines} lines")

@@ -41,7 +41,8 @@ def ensure_researcher(s: Session) -> str | None:
         return None
     try:
         with s.begin_nested():  # a savepoint: the failed insert leaves the transaction usable
-            return create_user(s, FIRST_RESEARCHER, "researcher")
+            # Printed once, so it sits in whatever captured stdout: changed at first login (RELIABILITY 35).
+            return create_user(s, FIRST_RESEARCHER, "researcher", one_time=True, admin=True)
     except (IntegrityError, ValueError):
         return None
 
@@ -145,7 +146,9 @@ def serve_command(
                               undo_seconds)  # fmt: skip
     server = web = sup = None
     if role in ("all", "web"):
-        server = create_server(app, host=host, port=port, threads=threads, clear_untrusted_proxy_headers=True)
+        # With trusted proxies the app itself decides whose X-Forwarded-For to believe (app.web.proxy).
+        server = create_server(app, host=host, port=port, threads=threads,
+                               clear_untrusted_proxy_headers=not settings.trusted_proxies)  # fmt: skip
         web = threading.Thread(target=server.run, name="waitress", daemon=True)
     if role != "web":
         sup = Supervisor(

@@ -2,14 +2,15 @@
 
 Per run (``app.store.gold``): while an annotator is qualifying there, only gold pairs of that run; once
 passed, the run's queue, with a keyed draw at ``Run.gold_rate`` handing a gold pair instead; after failing,
-nothing of that run. An excluded annotator gets nothing. Everything else is ``queries.claim_next``.
+nothing of that run, and while my last qualification answers are still inside their undo window
+(``pending``), nothing of it yet. An excluded annotator gets nothing. Everything else is ``queries.claim_next``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
-from datetime import datetime
+from datetime import datetime, timedelta
 
 from sqlalchemy import exists, func, or_, select
 from sqlmodel import Session
@@ -41,8 +42,10 @@ def next_pair(
     lease_s: int,
     exclude: tuple[str, ...] = (),
     seed: str = "",
+    undo_s: float = 0,
 ) -> Pair | None:
-    """Reserve (or hand out, for gold) the next pair for ``annotator_id``; None when there is none for me."""
+    """Reserve (or hand out, for gold) the next pair for ``annotator_id``; None when there is none for me.
+    Gold answers younger than ``undo_s`` do not count toward qualification yet (``gold.qualification``)."""
     me = session.get(Annotator, annotator_id)
     if me is None or me.excluded:
         return None
@@ -51,19 +54,20 @@ def next_pair(
         return live
     allowed: list[str] = []
     answered = None
+    settled = now - timedelta(seconds=undo_s) if undo_s > 0 else None
     for run in _runs_with_work(session, now):
-        q = gold.qualification(session, annotator_id, run)
+        q = gold.qualification(session, annotator_id, run, settled)
         provisional = q.status == "provisional"  # no gold left for me in this run, as of now
         if provisional and gold.scan_due(run, now) and (had := gold.gold_count(session, run.id)) < q.first:
             if gold.ensure_gold(session, run, q.first, now, annotator_id) > had:  # new pairs made gold
-                q = gold.qualification(session, annotator_id, run)
+                q = gold.qualification(session, annotator_id, run, settled)
                 provisional = q.status == "provisional"
         if q.status == "qualifying":
-            pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude)
+            pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed)
             if pair is not None:
                 return pair
             continue  # my gold pairs are with me already (the page preloads): the queue waits
-        if q.status == "failed":
+        if q.status in ("failed", "pending"):
             continue
         if run.gold_rate > 0 and not provisional:  # provisional: nothing to draw until a new scan
             if answered is None:
@@ -71,10 +75,10 @@ def next_pair(
                     select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)
                 ).scalar_one()
             if _draw(seed, annotator_id, answered + len(exclude)) < run.gold_rate:
-                pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude)
+                pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed)
                 if pair is None:  # I have seen every gold pair: promote one more clear pair, if any
                     gold.ensure_gold(session, run, gold.gold_count(session, run.id) + 1, now, annotator_id)
-                    pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude)
+                    pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed)
                 if pair is not None:
                     return pair
         allowed.append(run.id)

@@ -3,15 +3,18 @@
 Export is deterministic (rows ordered by pair id, source, annotator, label id; keys sorted) and a file
 export is written to a temporary file then renamed. Import checks every line first and writes nothing
 if any is bad; it is keyed on ``pair_id`` (and the annotator), so importing a file twice adds nothing.
-Pseudo-labels live in their own table and are never exported.
+Import streams: a first pass checks every line and keeps only a digest per pair, a second pass reads the
+lines again and writes them in one transaction, so memory stays a small multiple of one line, not of the
+file (RELIABILITY 37). Pseudo-labels live in their own table and are never exported.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -24,7 +27,7 @@ from app.config import iso_z
 from app.store.engine import transact
 from app.store.models import Annotator, Label, Pair, Run
 from app.store.payload import decode_payload, encode_payload
-from app.store.validate import SCHEMA, LineError, Record, parse_line, same_pair
+from app.store.validate import SCHEMA, LineError, Record, parse_line
 
 MAX_REPORTED_ERRORS = 50
 
@@ -136,12 +139,12 @@ def write_export(engine: Engine, out: Path, run_id: str | None = None, source: s
 # ---- import --------------------------------------------------------------------------------------
 
 
-def parse_all(lines: Iterable[str | bytes], spaces: dict[str, tuple[int, int]] | None = None) -> list[Record]:
-    """Check every line; raise ``ImportFailed`` listing each bad line (blank lines are skipped)."""
-    records: list[Record] = []
-    errors: list[tuple[int, str]] = []
-    first: dict[str, Record] = {}
-    keys: dict[tuple[str, str, str], str] = {}
+Lines = Iterable[str | bytes]
+
+
+def _records(lines: Lines, spaces: dict[str, tuple[int, int]] | None, errors: list[tuple[int, str]]
+             ) -> Iterator[Record]:  # fmt: skip
+    """The valid lines as records, one at a time; each bad line's error goes into ``errors``."""
     for n, raw in enumerate(lines, start=1):
         try:
             text = raw.decode("utf-8") if isinstance(raw, bytes) else raw
@@ -151,22 +154,46 @@ def parse_all(lines: Iterable[str | bytes], spaces: dict[str, tuple[int, int]] |
         if not text.strip():
             continue
         try:
-            rec = parse_line(text, n, spaces)
-            seen = first.setdefault(rec.pair_id, rec)
-            if seen is not rec and not same_pair(seen, rec):
-                raise LineError(f"pair_id {rec.pair_id} differs from line {seen.line_no}")
-            key = (rec.pair_id, rec.source, rec.annotator)
-            if keys.setdefault(key, rec.label) != rec.label:
-                raise LineError(
-                    f"a second, different {rec.source} label by {rec.annotator} for {rec.pair_id}"
-                )
+            yield parse_line(text, n, spaces)
         except LineError as exc:
             errors.append((n, str(exc)))
+
+
+def _digest(rec: Record) -> bytes:
+    """What must agree between two lines of one pair: run, env, length and both segments' arrays."""
+    h = hashlib.sha256(f"{rec.run_id}|{rec.env}|{rec.segment_length}".encode())
+    for key in sorted(rec.arrays):
+        h.update(key.encode())
+        h.update(np.ascontiguousarray(rec.arrays[key]).tobytes())
+    return h.digest()
+
+
+def check_all(lines: Lines, spaces: dict[str, tuple[int, int]] | None = None) -> int:
+    """Check every line (blank lines are skipped), keeping a digest per pair, not the records; raise
+    ``ImportFailed`` listing each bad line; returns how many records there are."""
+    errors: list[tuple[int, str]] = []
+    first: dict[str, tuple[int, bytes]] = {}
+    keys: dict[tuple[str, str, str], str] = {}
+    count = 0
+    for rec in _records(lines, spaces, errors):
+        seen_line, seen_digest = first.setdefault(rec.pair_id, (rec.line_no, digest := _digest(rec)))
+        if seen_line != rec.line_no and seen_digest != digest:
+            errors.append((rec.line_no, f"pair_id {rec.pair_id} differs from line {seen_line}"))
             continue
-        records.append(rec)
+        if keys.setdefault((rec.pair_id, rec.source, rec.annotator), rec.label) != rec.label:
+            errors.append((rec.line_no, f"a second, different {rec.source} label by {rec.annotator} for {rec.pair_id}"))
+            continue
+        count += 1
     if errors:
         raise ImportFailed(errors[:MAX_REPORTED_ERRORS])
-    return records
+    return count
+
+
+def parse_all(lines: Lines, spaces: dict[str, tuple[int, int]] | None = None) -> list[Record]:
+    """Every line as a record (for callers that want them all in memory); ``ImportFailed`` as ``check_all``."""
+    lines = list(lines)
+    check_all(lines, spaces)
+    return list(_records(lines, spaces, []))
 
 
 def _check_against_db(s: Session, records: list[Record]) -> None:
@@ -195,12 +222,20 @@ def _annotator_id(s: Session, name: str, cache: dict[str, int]) -> int:
     return cache[name]
 
 
-def store_records(s: Session, records: list[Record]) -> ImportResult:
-    """Insert what is new in ``records`` in the caller's transaction."""
-    _check_against_db(s, records)
-    pairs = labels = 0
+def store_records(s: Session, records: Iterable[Record]) -> ImportResult:
+    """Insert what is new in ``records`` in the caller's transaction; a pair that exists with another
+    run/env/length raises ``ImportFailed`` (the caller's transaction then writes nothing)."""
+    pairs = labels = lines = 0
     users: dict[str, int] = {}
+    errors: list[tuple[int, str]] = []
     for rec in records:
+        lines += 1
+        try:
+            _check_against_db(s, [rec])
+        except ImportFailed as exc:
+            errors += exc.errors
+        if errors:
+            continue  # keep looking for more of them; nothing will be written
         if s.get(Run, rec.run_id) is None:
             s.add(Run(id=rec.run_id, env=rec.env, method="imported", teacher=rec.source, status="finished"))
             s.flush()
@@ -251,12 +286,16 @@ def store_records(s: Session, records: list[Record]) -> ImportResult:
             s.add(pair)
         s.flush()
         labels += 1
-    return ImportResult(pairs_added=pairs, labels_added=labels, lines=len(records))
+    if errors:
+        raise ImportFailed(errors[:MAX_REPORTED_ERRORS])
+    return ImportResult(pairs_added=pairs, labels_added=labels, lines=lines)
 
 
 def import_jsonl(
-    engine: Engine, lines: Iterable[str | bytes], spaces: dict[str, tuple[int, int]] | None = None
+    engine: Engine, lines: Callable[[], Lines] | list, spaces: dict[str, tuple[int, int]] | None = None
 ) -> ImportResult:
-    """Validate every line, then add all new pairs and labels in one transaction (or none)."""
-    records = parse_all(lines, spaces)
-    return transact(engine, store_records, records)
+    """Validate every line, then add all new pairs and labels in one transaction (or none). ``lines`` is
+    read twice: a list, or a function that opens the lines afresh (a file, a request body)."""
+    reread = lines if callable(lines) else (lambda: lines)
+    check_all(reread(), spaces)
+    return transact(engine, lambda s: store_records(s, _records(reread(), spaces, [])))

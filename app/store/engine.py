@@ -7,6 +7,7 @@ No Flask here: the learner process, render workers and the CLI use these directl
 
 from __future__ import annotations
 
+import os
 import random
 import time
 from collections.abc import Callable, Iterator
@@ -40,6 +41,8 @@ def make_engine(url: str, busy_ms: int = 20_000) -> Engine:
     if url in ("sqlite://", "sqlite:///:memory:"):
         kwargs["poolclass"] = StaticPool
     engine = create_engine(url, **kwargs)
+    if engine.url.database not in (None, "", ":memory:"):
+        private_file(engine.url.database)
 
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn, _record):  # noqa: ANN001 - DBAPI objects
@@ -57,6 +60,20 @@ def make_engine(url: str, busy_ms: int = 20_000) -> Engine:
         conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
     return engine
+
+
+def private_file(path: str) -> None:
+    """Create the SQLite file ``path`` readable by this user only (0600), or make an existing one so:
+    it holds password hashes and every label, and SQLite gives its WAL and SHM files the same mode
+    (RELIABILITY 39)."""
+    try:
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    except FileExistsError:
+        for name in (path, f"{path}-wal", f"{path}-shm"):
+            if os.path.exists(name) and os.stat(name).st_mode & 0o077:
+                os.chmod(name, 0o600)
+    except FileNotFoundError:
+        pass  # no such folder: SQLite says so when it first connects, as before
 
 
 @contextmanager

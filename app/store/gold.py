@@ -9,11 +9,18 @@ a ``GoldServe`` row of their own, since everyone answers the same gold pairs.
 Qualification per run: the first ``Run.gold_first`` pairs an annotator gets there are gold; their labels
 count once ``Run.gold_pass`` of those are right, and afterwards gold pairs keep coming at ``gold_rate``
 (``qualification`` says what happens while a run has fewer gold pairs than that).
+
+The gate holds against someone who answers blindly and looks at what the API tells them (RELIABILITY
+32): a gold answer counts toward qualification and gold accuracy only once its undo window has closed
+(``settled_before``), so reading one's standing and then undoing teaches nothing that can still be used;
+every annotator meets the run's gold pairs in a keyed order of their own (``serve_gold``), under clip
+URLs of their own (``app.web.media``), and a gold serve that ran out takes no answer.
 """
 
 from __future__ import annotations
 
 import hashlib
+import hmac
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 
@@ -30,7 +37,8 @@ SCAN_EVERY_S = 10.0
 SCAN_LIMIT = 2000
 
 
-def _aware(t: datetime) -> datetime:
+def aware(t: datetime) -> datetime:
+    """``t`` as an aware UTC datetime."""
     return t if t.tzinfo is not None else t.replace(tzinfo=timezone.utc)  # SQLite hands back naive UTC
 
 
@@ -104,7 +112,7 @@ def gold_count(session: Session, run_id: str) -> int:
 
 def scan_due(run: Run, now: datetime) -> bool:
     """Whether the run's pairs may be looked through for automatic gold again (``SCAN_EVERY_S``)."""
-    return run.gold_scan_at is None or (now - _aware(run.gold_scan_at)).total_seconds() >= SCAN_EVERY_S
+    return run.gold_scan_at is None or (now - aware(run.gold_scan_at)).total_seconds() >= SCAN_EVERY_S
 
 
 def ensure_gold(session: Session, run: Run, want: int, now: datetime, unseen_by: int | None = None) -> int:
@@ -143,9 +151,9 @@ def ensure_gold(session: Session, run: Run, want: int, now: datetime, unseen_by:
 
 
 def _gold_answers(session: Session, annotator_id: int, run_id: str):
-    """(label choice, gold answer) of my answers on the run's gold pairs, oldest first."""
+    """(label choice, gold answer, answered at) of my answers on the run's gold pairs, oldest first."""
     return session.exec(
-        select(Label.choice, Pair.gold_answer)
+        select(Label.choice, Pair.gold_answer, Label.created_at)
         .join(Pair, Pair.id == Label.pair_id)
         .where(Label.annotator_id == annotator_id, Pair.run_id == run_id, Pair.gold_answer.is_not(None))
         .order_by(Label.id)
@@ -153,17 +161,25 @@ def _gold_answers(session: Session, annotator_id: int, run_id: str):
 
 
 def _unanswered_gold(annotator_id: int, run_id: str):
+    return and_(Pair.run_id == run_id, unanswered_gold(annotator_id))
+
+
+def unanswered_gold(annotator_id: int):
+    """SQL: a gold pair (of any run) I have not answered, nor labeled the original of."""
     return and_(
-        Pair.run_id == run_id, Pair.gold_answer.is_not(None),
-        ~_answered_by(annotator_id, Pair.id), ~_answered_by(annotator_id, Pair.gold_of),
+        Pair.gold_answer.is_not(None), ~_answered_by(annotator_id, Pair.id), ~_answered_by(annotator_id, Pair.gold_of),
     )  # fmt: skip
 
 
-def qualification(session: Session, annotator_id: int, run: Run) -> Qualification:
-    """My standing on ``run``.
+def qualification(session: Session, annotator_id: int, run: Run, settled_before: datetime | None = None
+                  ) -> Qualification:  # fmt: skip
+    """My standing on ``run``, judged on gold answers given before ``settled_before`` only (the end of the
+    undo window: answers that can still change count for nothing; None: every answer).
 
     ``qualifying``: fewer than ``gold_first`` gold answers, more gold to give me, the pass mark in reach.
-    ``passed`` / ``failed``: after ``gold_first`` gold answers (failed as soon as the mark is out of reach).
+    ``pending``: all the gold I can be given now is answered, some of it still inside its undo window.
+    ``passed`` / ``failed``: after ``gold_first`` settled gold answers (failed as soon as the mark is out of
+    reach).
     ``provisional``: the run has no more gold for me yet; judged on the answers there are at the same
     rate (none: unchecked), so labeling never deadlocks on a run that cannot make gold pairs. My labels
     count when passed or provisional.
@@ -171,24 +187,28 @@ def qualification(session: Session, annotator_id: int, run: Run) -> Qualificatio
     first, needed = max(0, run.gold_first), min(max(0, run.gold_pass), max(0, run.gold_first))
     if first == 0:
         return Qualification("passed", 0, 0, 0, 0)
-    answers = _gold_answers(session, annotator_id, run.id)[:first]
-    answered, right = len(answers), sum(choice == g for choice, g in answers)
+    given = _gold_answers(session, annotator_id, run.id)[:first]
+    settled = [(c, g) for c, g, at in given if settled_before is None or aware(at) < settled_before]
+    answered, right = len(settled), sum(choice == g for choice, g in settled)
     if right + (first - answered) < needed:
         return Qualification("failed", answered, right, needed, first)
     if answered >= first:
         return Qualification("passed", answered, right, needed, first)
-    more = session.exec(
+    more = len(given) < first and session.exec(
         select(func.count()).select_from(Pair).where(_unanswered_gold(annotator_id, run.id))
     ).scalar_one()
     if more:
         return Qualification("qualifying", answered, right, needed, first)
+    if len(given) > answered:  # the rest is decided once those answers can no longer be taken back
+        return Qualification("pending", answered, right, needed, first)
     if answered and right * first < needed * answered:
         return Qualification("failed", answered, right, needed, first)
     return Qualification("provisional", answered, right, needed, first)
 
 
-def gold_accuracy(session: Session, annotator_id: int, run_id: str | None = None) -> tuple[int, int]:
-    """(right, answered) over all my gold answers (of one run, or of every run)."""
+def gold_accuracy(session: Session, annotator_id: int, run_id: str | None = None,
+                  settled_before: datetime | None = None) -> tuple[int, int]:  # fmt: skip
+    """(right, answered) over my gold answers given before ``settled_before`` (of one run, or of every run)."""
     q = (
         select(Label.choice, Pair.gold_answer)
         .join(Pair, Pair.id == Label.pair_id)
@@ -196,6 +216,8 @@ def gold_accuracy(session: Session, annotator_id: int, run_id: str | None = None
     )
     if run_id is not None:
         q = q.where(Pair.run_id == run_id)
+    if settled_before is not None:
+        q = q.where(Label.created_at < settled_before)
     answers = session.exec(q).all()
     return sum(c == g for c, g in answers), len(answers)
 
@@ -216,18 +238,24 @@ def _answered_by(annotator_id: int, pair_id_column):
     return exists().where(and_(Label.pair_id == pair_id_column, Label.annotator_id == annotator_id))
 
 
+def gold_order(seed: str, annotator_id: int, pair_id: str) -> bytes:
+    """Where a gold pair stands in ``annotator_id``'s own order: a keyed hash, so no two people meet the
+    gold pairs in the same order and nobody can work out another's."""
+    return hmac.new(seed.encode(), f"gold-order:{annotator_id}:{pair_id}".encode(), hashlib.sha256).digest()
+
+
 def serve_gold(
-    session: Session, annotator_id: int, run_id: str, now: datetime, lease_s: int, exclude: tuple[str, ...] = ()
+    session: Session, annotator_id: int, run_id: str, now: datetime, lease_s: int, exclude: tuple[str, ...] = (),
+    seed: str = "",
 ) -> Pair | None:
-    """Hand me a gold pair of ``run_id`` I have not answered (nor labeled the original of)."""
-    pair = session.exec(
-        select(Pair)
-        .where(_unanswered_gold(annotator_id, run_id), Pair.id.not_in(exclude))
-        .order_by(Pair.created_at, Pair.id)
-        .limit(1)
-    ).scalars().first()
-    if pair is None:
+    """Hand me a gold pair of ``run_id`` I have not answered (nor labeled the original of), the first in my
+    keyed order (``gold_order``)."""
+    ids = session.exec(
+        select(Pair.id).where(_unanswered_gold(annotator_id, run_id), Pair.id.not_in(exclude))
+    ).scalars().all()  # ids only: a run has at most a few hundred gold pairs
+    if not ids:
         return None
+    pair = session.get(Pair, min(ids, key=lambda pid: gold_order(seed, annotator_id, pid)))
     until = now + timedelta(seconds=lease_s)
     serve = session.exec(
         select(GoldServe).where(GoldServe.pair_id == pair.id, GoldServe.annotator_id == annotator_id)
@@ -260,9 +288,10 @@ def gold_copy_answered(annotator_id: int):
 _COPY = aliased(Pair, name="gold_copy")  # built once: constructing SQL expressions costs ~1 ms each
 
 
-def annotator_gold(session: Session, run: Run | None) -> dict[str, dict]:
+def annotator_gold(session: Session, run: Run | None, settled_before: datetime | None = None) -> dict[str, dict]:
     """Per annotator name: gold answers and how many were right (of ``run``, or of every run), whether
-    they are excluded, and with a run their qualification status there."""
+    they are excluded, and with a run their qualification status there (judged as ``qualification``
+    judges it at ``settled_before``)."""
     q = (
         select(Annotator.id, Annotator.name, Annotator.excluded, Label.choice, Pair.gold_answer)
         .outerjoin(Label, Label.annotator_id == Annotator.id)
@@ -279,6 +308,6 @@ def annotator_gold(session: Session, run: Run | None) -> dict[str, dict]:
             row["gold_right"] += choice == answer
     for row in out.values():
         if run is not None:
-            row["qualification"] = qualification(session, row["id"], run).status
+            row["qualification"] = qualification(session, row["id"], run, settled_before).status
         row["gold_accuracy"] = row["gold_right"] / row["gold_answered"] if row["gold_answered"] else None
     return out

@@ -35,8 +35,16 @@ schema_table = Table(
 )
 
 #: Explicit, non-additive migrations: (version, description, fn). Version 1 is the first release.
+def _first_admin(conn: Connection) -> None:
+    conn.execute(text(
+        "UPDATE annotators SET admin = :yes WHERE id = (SELECT min(id) FROM annotators WHERE role = 'researcher') "
+        "AND NOT EXISTS (SELECT 1 FROM annotators WHERE admin = :yes)"
+    ).bindparams(yes=True))  # fmt: skip
+
+
 STEPS: list[tuple[int, str, Callable[[Connection], None]]] = [
     (1, "first release: tables created by the additive step", lambda conn: None),
+    (2, "third release: the oldest researcher is the admin (may create researchers)", _first_admin),
 ]
 
 

@@ -76,6 +76,8 @@ class Annotator(SQLModel, table=True):
     password_hash: str = ""  # empty: cannot log in (e.g. a name that only arrived by import)
     session_version: int = 0  # in every session cookie; bumped at logout, so older cookies stop working
     excluded: bool = False  # set by a researcher: gets no pairs, and the labels given stop reaching learners
+    must_change_password: bool = False  # a password that was printed (serve's first researcher): change it first
+    admin: bool = False  # may create researchers: the first researcher
     created_at: datetime = Field(default_factory=utcnow)
 
 

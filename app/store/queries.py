@@ -15,12 +15,15 @@ from datetime import datetime, timedelta
 
 from sqlalchemy import and_, exists, func, or_, select, true, update
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
-from app.store.gold import gold_copy_answered, serve_of
+from app.store.gold import aware, gold_copy_answered, serve_of, unanswered_gold
 from app.store.models import CHOICES, Annotator, Label, Pair
 
 CANDIDATES = 8
+#: What a late answer hears, on any pair: the reservation (or gold serve) ran out.
+EXPIRED = "your time on this pair ran out: ask for the next pair"
 
 
 class QueueError(Exception):
@@ -133,6 +136,8 @@ def submit_label(
         raise QueueError(409, "pair is not ready to be labeled")
     if pair.gold_answer is not None:
         return _submit_gold(session, pair, annotator_id, choice, now, client_ms, swapped)
+    if pair.reserved_by == annotator_id and pair.reserved_until is not None and aware(pair.reserved_until) < now:
+        raise QueueError(409, EXPIRED)  # as for a gold pair: a late answer tells nothing about the pair
     response_ms = _response_ms(
         pair, annotator_id, now, client_ms
     )  # before the UPDATE clears shown_at's owner
@@ -142,6 +147,7 @@ def submit_label(
             Pair.id == pair_id,
             Pair.labels_count < Pair.labels_wanted,
             Pair.reserved_by == annotator_id,  # only the holder of the reservation (RELIABILITY 28)
+            Pair.reserved_until >= now,
         )
         .values(labels_count=Pair.labels_count + 1, reserved_by=None, reserved_until=None)
     ).rowcount
@@ -176,6 +182,8 @@ def _submit_gold(
     serve = serve_of(session, pair.id, annotator_id)
     if serve is None:
         raise QueueError(409, "this pair is not reserved for you: ask for the next pair")
+    if aware(serve.until) < now:  # RELIABILITY 32: an answer given after the serve ran out counts nowhere
+        raise QueueError(409, EXPIRED)
     label = Label(
         pair_id=pair.id, annotator_id=annotator_id, source="human",
         choice=SWAP_CHOICE[choice] if swapped else choice, created_at=now,
@@ -214,10 +222,16 @@ def _label_of(session: Session, pair_id: str, annotator_id: int) -> Label | None
 def undo_label(
     session: Session, pair_id: str, annotator_id: int, now: datetime, window_s: int, lease_s: int
 ) -> None:
-    """Delete my answer if it is younger than ``window_s``; the pair is reserved to me again."""
+    """Delete my answer if it is younger than ``window_s``; the pair is reserved to me again. An excluded
+    account cannot undo (its answers were set aside and their pairs reopened already: RELIABILITY 34)."""
+    me = session.get(Annotator, annotator_id)
+    if me is not None and me.excluded:
+        raise QueueError(403, "your account is paused by the researcher")
     label = _label_of(session, pair_id, annotator_id)
     if label is None:
         raise QueueError(404, "no answer of yours on this pair")
+    if label.excluded:  # set aside by the researcher: its pair was reopened, taking it back would count twice
+        raise QueueError(409, "this answer was set aside by the researcher and cannot be changed")
     if (now - label.created_at).total_seconds() > window_s:
         raise QueueError(409, "too late to undo this answer")
     session.delete(label)
@@ -277,25 +291,33 @@ QUEUE_LEFT_CAP = 1000
 
 
 def progress(session: Session, annotator_id: int, now: datetime) -> Progress:
-    """My answers today (UTC) and in all, and how many ready pairs I could still be given."""
+    """My answers today (UTC) and in all, and how many ready pairs I could still be given.
+
+    The count takes one step down for every answer, gold or not, and none for being handed a pair: it
+    counts ordinary pairs open to me that have no gold copy, plus gold pairs I have not answered (nor
+    labeled the original of), so it never tells a gold pair from another (RELIABILITY 32)."""
     midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
     mine = select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)
     today = session.exec(mine.where(Label.created_at >= midnight)).scalar_one()
     total = session.exec(mine).scalar_one()
+    has_copy = select(_COPIED.gold_of).where(_COPIED.gold_of.is_not(None))
+    ordinary = and_(
+        Pair.labels_count < Pair.labels_wanted,
+        or_(_free(now), Pair.reserved_by == annotator_id),
+        _not_labeled_by(annotator_id),
+        Pair.id.not_in(has_copy),
+    )
     open_for_me = (
         select(Pair.id)
-        .where(
-            Pair.render_status == "ready",
-            Pair.labels_count < Pair.labels_wanted,
-            or_(_free(now), Pair.reserved_by == annotator_id),
-            _not_labeled_by(annotator_id),
-            ~gold_copy_answered(annotator_id),
-        )
+        .where(Pair.render_status == "ready", or_(ordinary, unanswered_gold(annotator_id)))
         .limit(QUEUE_LEFT_CAP + 1)  # the per-row checks stop here: a count of 50k pairs took 55 ms
     )
     left = session.exec(select(func.count()).select_from(open_for_me.subquery())).scalar_one()
     return Progress(done_today=today, done_total=total, queue_left=min(left, QUEUE_LEFT_CAP),
                     queue_left_more=left > QUEUE_LEFT_CAP)  # fmt: skip
+
+
+_COPIED = aliased(Pair, name="copied")
 
 
 def labels_after(session: Session, run_id: str, after_id: int, settled_before: datetime) -> list[Label]:

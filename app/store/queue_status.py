@@ -7,7 +7,7 @@ The learner's heartbeat records its next query session (``Run.next_ask_step``) a
 from __future__ import annotations
 
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta
 
 from sqlalchemy import and_, func, select
 from sqlmodel import Session
@@ -30,8 +30,9 @@ class EmptyQueue:
     retry_after_s: int
 
 
-def why_empty(session: Session, annotator_id: int, now: datetime) -> EmptyQueue:
-    """The most useful explanation for ``annotator_id`` finding the queue empty at ``now``."""
+def why_empty(session: Session, annotator_id: int, now: datetime, undo_s: float = 0) -> EmptyQueue:
+    """The most useful explanation for ``annotator_id`` finding the queue empty at ``now`` (gold answers
+    younger than ``undo_s`` are not judged yet, as in ``app.store.assign``)."""
     me = session.get(Annotator, annotator_id)
     if me is not None and me.excluded:
         return EmptyQueue("excluded", "Your account is paused by the researcher: your answers are not used now.",
@@ -41,13 +42,17 @@ def why_empty(session: Session, annotator_id: int, now: datetime) -> EmptyQueue:
     )
     if not runs:
         return EmptyQueue("no_run", "No run is asking for labels right now.", 30)
-    standing = {r.id: qualification(session, annotator_id, r) for r in runs}
+    settled = now - timedelta(seconds=undo_s) if undo_s > 0 else None
+    standing = {r.id: qualification(session, annotator_id, r, settled) for r in runs}
     failed = [q for q in standing.values() if q.status == "failed"]
     if len(failed) == len(runs):
         q = failed[0]
         return EmptyQueue("not_qualified", f"You answered {q.right} of {q.answered} check pairs as expected "
                           f"({q.needed} of {q.first} needed), so this run does not use your answers. "
                           "Please ask the researcher.", 60)  # fmt: skip
+    if all(q.status in ("failed", "pending") for q in standing.values()):
+        return EmptyQueue("checking", "Your first answers are being checked; they count once they can no longer be "
+                          "changed. Next pairs in a few seconds.", max(1, min(30, int(undo_s) + 1)))  # fmt: skip
     runs = [r for r in runs if standing[r.id].status != "failed"]
     ids = [r.id for r in runs]
     mine = select(Label.pair_id).where(Label.annotator_id == annotator_id)

@@ -11,7 +11,7 @@ import json
 import uuid
 from datetime import datetime
 
-from sqlalchemy import select, update
+from sqlalchemy import func, select, update
 from sqlmodel import Session
 
 from app.config import iso_z
@@ -138,16 +138,22 @@ def set_labeling(s: Session, run_id: str, now: datetime, instruction: object = _
     return run
 
 
-def change_status(s: Session, run_id: str, action: str, now: datetime) -> Run:
-    """``action`` is "start" or "stop"; 404 unknown run, 409 when the run's status does not allow it."""
+def change_status(s: Session, run_id: str, action: str, now: datetime, max_running: int | None = None) -> Run:
+    """``action`` is "start" or "stop"; 404 unknown run, 409 when the run's status does not allow it, or
+    when ``max_running`` runs are running already (each costs a learner process: RELIABILITY 38)."""
     ((target, allowed),) = TRANSITIONS[action].items()
-    changed = s.exec(
-        update(Run).where(Run.id == run_id, Run.status.in_(allowed)).values(status=target, updated_at=now)
-    ).rowcount
+    where = [Run.id == run_id, Run.status.in_(allowed)]
+    if target == "running" and max_running is not None:  # counted in the same statement as the change
+        running = select(func.count()).select_from(Run).where(Run.status == "running").scalar_subquery()
+        where.append(running < max_running)
+    changed = s.exec(update(Run).where(*where).values(status=target, updated_at=now)).rowcount
     run = s.get(Run, run_id, populate_existing=True)
     if run is None:
         raise QueueError(404, "unknown run")
     if changed != 1:
+        if run.status in allowed:
+            raise QueueError(409, f"{max_running} runs are running already, the most this deployment allows "
+                             "(PREFLAB_MAX_RUNNING_RUNS): stop one first")  # fmt: skip
         raise QueueError(409, f"cannot {action} a run that is {run.status}")
     return run
 

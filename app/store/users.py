@@ -15,16 +15,20 @@ from app.store.models import ROLES, Annotator, Label, Pair
 NAME_RE = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
 
 
-def create_user(s: Session, name: str, role: str) -> str:
-    """Add an account and return its new random password (only its hash is stored)."""
+def create_user(s: Session, name: str, role: str, one_time: bool = False, admin: bool = False) -> str:
+    """Add an account and return its new random password (only its hash is stored). ``one_time``: the
+    password must be changed at first login; ``admin``: the account may create researchers."""
     if not NAME_RE.match(name):
         raise ValueError("name must be 1-64 letters, digits or _.@-")
     if role not in ROLES:
         raise ValueError(f"role must be one of {', '.join(ROLES)}")
     if s.exec(select(Annotator.id).where(Annotator.name == name)).first() is not None:
         raise ValueError(f"user {name!r} already exists")
+    if role == "researcher" and not admin:  # the first researcher is the admin, however it was made
+        admin = s.exec(select(Annotator.id).where(Annotator.admin.is_(True))).first() is None
     password = secrets.token_urlsafe(12)
-    s.add(Annotator(name=name, role=role, password_hash=generate_password_hash(password)))
+    s.add(Annotator(name=name, role=role, password_hash=generate_password_hash(password),
+                    must_change_password=one_time, admin=admin))  # fmt: skip
     s.flush()
     return password
 
@@ -55,6 +59,7 @@ def set_password(s: Session, annotator_id: int, password: str) -> int:
     if user is None:
         raise LookupError("no such account")
     user.password_hash = generate_password_hash(password)
+    user.must_change_password = False
     user.session_version += 1
     s.add(user)
     s.flush()

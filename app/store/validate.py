@@ -20,6 +20,8 @@ from app.store.models import CHOICES, LABEL_SOURCES
 SCHEMA = "preflab.pair/1"
 NAME_RE = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
 ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,200}$")
+#: Deepest nesting of a line's ``meta`` (the learner writes 2 levels); deeper is a line error.
+MAX_META_DEPTH = 32
 
 #: env name -> (obs_dim, act_dim) of the flattened state observation the learner stores.
 ENV_SPACES: dict[str, tuple[int, int]] = {
@@ -101,6 +103,8 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
         obj = json.loads(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as exc:
         raise LineError(f"not JSON ({exc.msg} at column {exc.colno})") from exc
+    except RecursionError:
+        raise LineError("nested too deeply to be a pair") from None
     if not isinstance(obj, dict):
         raise LineError("must be a JSON object")
     if obj.get("schema") != SCHEMA:
@@ -149,7 +153,7 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
         raise LineError("tags must be a list of strings")
     meta = obj.get("meta", {})
     if not isinstance(meta, dict) or not finite_json(meta):
-        raise LineError("meta must be an object of finite values")
+        raise LineError(f"meta must be an object of finite values, nested at most {MAX_META_DEPTH} deep")
     return Record(
         line_no=line_no,
         pair_id=obj["pair_id"],
@@ -169,19 +173,16 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
     )
 
 
-def same_pair(a: Record, b: Record) -> bool:
-    """True when two lines describe the same segments (they may carry different labels)."""
-    if (a.run_id, a.env, a.segment_length) != (b.run_id, b.env, b.segment_length):
-        return False
-    return all(np.array_equal(a.arrays[k], b.arrays[k]) for k in a.arrays)
-
-
-def finite_json(value: Any) -> bool:
-    """True when ``value`` (from JSON) holds no NaN/inf floats anywhere."""
-    if isinstance(value, float):
-        return math.isfinite(value)
-    if isinstance(value, dict):
-        return all(finite_json(v) for v in value.values())
-    if isinstance(value, list):
-        return all(finite_json(v) for v in value)
+def finite_json(value: Any, max_depth: int = MAX_META_DEPTH) -> bool:
+    """True when ``value`` (from JSON) holds no NaN/inf floats anywhere and nests at most ``max_depth``
+    containers deep. Iterative: a hostile file cannot make it recurse (RELIABILITY 37)."""
+    stack = [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, float) and not math.isfinite(item):
+            return False
+        if isinstance(item, dict | list):
+            if depth > max_depth:
+                return False
+            stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict) else item))
     return True

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from flask import Blueprint, abort, current_app, jsonify, render_template, request, url_for
+from flask import Blueprint, abort, current_app, jsonify, render_template, request
 
 from app.config import Settings, iso_z
 from app.store import assign, db, gold, history, queries, queue_status
@@ -10,6 +10,7 @@ from app.store.instructions import instruction_of
 from app.store.models import Pair, Run
 from app.web.auth import current_user
 from app.web.inputs import int_arg, int_in, json_body
+from app.web.media import pair_clip_urls
 
 #: Longest answer time stored (a day); the server's own measure caps the page's anyway.
 MAX_RESPONSE_MS = 86_400_000
@@ -27,38 +28,38 @@ def _me() -> int:
     return user.id
 
 
-def _clip_urls(pair: Pair, side: str) -> tuple[str | None, str | None]:
-    """(MP4, WebM) URLs of one side's clips."""
-    names = getattr(pair, f"{side}_clip"), getattr(pair, f"{side}_clip_webm")
-    return tuple(url_for("media.clip", name=n) if n else None for n in names)  # type: ignore[return-value]
-
-
 def _swapped(pair_id: str) -> bool:
     return queries.shown_swapped(_settings().secret_key, _me(), pair_id)
 
 
-def pair_public(pair: Pair, fps: int, swapped: bool = False) -> dict:
-    """What an annotator may see of a pair: clips (in the order shown to them) and timing, never
-    rewards, metadata or whether the sides were swapped."""
-    left, right = _clip_urls(pair, "left"), _clip_urls(pair, "right")
-    if swapped:
-        left, right = right, left
+def pair_public(pair: Pair, fps: int, reserved_until=None) -> dict:
+    """What an annotator may see of a pair: clips (in the order shown to them, under names of their own),
+    timing and until when it is theirs; never rewards, metadata or whether the sides were swapped."""
     return {
         "pair_id": pair.id,
-        "left_url": left[0], "left_webm_url": left[1],
-        "right_url": right[0], "right_webm_url": right[1],
+        **pair_clip_urls(_settings().secret_key, _me(), pair),
         "segment_length": pair.segment_length,
         "fps": pair.fps or fps,
-        "reserved_until": iso_z(until) if (until := _reserved_until(pair)) else None,
+        "reserved_until": iso_z(reserved_until) if reserved_until else None,
     }
 
 
-def _reserved_until(pair: Pair):
-    """Until when the pair is mine: its reservation, or for a gold pair my serve of it."""
-    if pair.gold_answer is None:
-        return pair.reserved_until
-    serve = gold.serve_of(db.session(), pair.id, _me())
-    return serve.until if serve is not None else None
+def _held(session, pair: Pair | None, annotator_id: int) -> tuple[Pair | None, object]:
+    """``(pair, until when it is mine)``, read in the write that handed it to me: its reservation, or for a
+    gold pair my serve of it (one meaning for both: RELIABILITY 32)."""
+    if pair is None or pair.gold_answer is None:
+        return pair, pair.reserved_until if pair is not None else None
+    serve = gold.serve_of(session, pair.id, annotator_id)
+    return pair, serve.until if serve is not None else None
+
+
+def _next_held(session, annotator_id: int, *args) -> tuple[Pair | None, object]:
+    return _held(session, assign.next_pair(session, annotator_id, *args), annotator_id)
+
+
+def _undo_held(session, pair_id: str, annotator_id: int, *args) -> tuple[Pair | None, object]:
+    queries.undo_label(session, pair_id, annotator_id, *args)
+    return _held(session, session.get(Pair, pair_id, populate_existing=True), annotator_id)
 
 
 @bp.get("/")
@@ -73,11 +74,11 @@ def next_pair():
     """Reserve and describe the next pair for me (200), or 204 when the queue is empty."""
     s = _settings()
     exclude = tuple(x for x in request.args.get("exclude", "").split(",") if x)[:8]
-    pair = db.write(assign.next_pair, _me(), s.clock(), s.lease_seconds, exclude, s.secret_key)
+    pair, until = db.write(_next_held, _me(), s.clock(), s.lease_seconds, exclude, s.secret_key, s.undo_seconds)
     if pair is None:
         return "", 204
     run = db.session().get(Run, pair.run_id)
-    return jsonify({**pair_public(pair, s.clip_fps, _swapped(pair.id)), "env": pair.env,
+    return jsonify({**pair_public(pair, s.clip_fps, until), "env": pair.env,
                     "instruction": instruction_of(run, pair.env),
                     "watch_first": run is None or run.watch_first is not False})  # fmt: skip
 
@@ -85,7 +86,8 @@ def next_pair():
 @bp.get("/api/queue/why")
 def why_empty():
     """Why the queue is empty for me and when to ask again (``reason``, ``message``, ``retry_after_s``)."""
-    why = queue_status.why_empty(db.session(), _me(), _settings().clock())
+    s = _settings()
+    why = queue_status.why_empty(db.session(), _me(), s.clock(), s.undo_seconds)
     resp = jsonify({"reason": why.reason, "message": why.message, "retry_after_s": why.retry_after_s})
     resp.headers["Retry-After"] = str(why.retry_after_s)
     return resp
@@ -115,11 +117,10 @@ def undo(pair_id: str):
     """Take back my last answer on this pair within the undo window; the pair is mine again."""
     s = _settings()
     try:
-        db.write(queries.undo_label, pair_id, _me(), s.clock(), s.undo_seconds, s.lease_seconds)
+        pair, until = db.write(_undo_held, pair_id, _me(), s.clock(), s.undo_seconds, s.lease_seconds)
     except queries.QueueError as exc:
         abort(exc.status, exc.message)
-    pair = db.session().get(Pair, pair_id, populate_existing=True)
-    return jsonify(pair_public(pair, s.clip_fps, _swapped(pair_id)))
+    return jsonify(pair_public(pair, s.clip_fps, until))
 
 
 @bp.get("/api/me/history")
@@ -131,8 +132,10 @@ def my_history():
     sess = db.session()
     items = []
     for lab, pair, pressed, can_change in history.recent_answers(sess, _me(), s.clock(), s.undo_seconds, limit):
-        items.append({**pair_public(pair, s.clip_fps, bool(lab.swapped)), "answered_at": iso_z(lab.created_at),
-                      "choice": pressed, "response_ms": lab.response_ms, "can_change": can_change})  # fmt: skip
+        # An answered pair is nobody's reservation: the same null for every pair (RELIABILITY 32).
+        items.append({**pair_public(pair, s.clip_fps),
+                      "answered_at": iso_z(lab.created_at), "choice": pressed, "response_ms": lab.response_ms,
+                      "can_change": can_change})  # fmt: skip
     return jsonify({"answers": items, "today": history.today_summary(sess, _me(), s.clock())})
 
 

@@ -28,6 +28,8 @@ from app.store.users import check_login, end_sessions, set_password
 bp = Blueprint("auth", __name__)
 
 ALLOW_ANONYMOUS = {"auth.login", "healthz", "static"}
+#: All a logged-in account may reach while its printed one-time password is unchanged (RELIABILITY 35).
+BEFORE_PASSWORD_CHANGE = {"auth.change_password", "auth.logout", "auth.login", "healthz", "static"}
 UNSAFE_METHODS = {"POST", "PUT", "PATCH", "DELETE"}
 
 
@@ -63,11 +65,16 @@ def _csrf_ok() -> bool:
 def guard() -> object | None:
     """``before_request``: login for everything not allow-listed (RELIABILITY 25), then CSRF on unsafe
     methods."""
-    if request.endpoint not in ALLOW_ANONYMOUS and current_user() is None:
-        wants_page = request.method == "GET" and not request.path.startswith(("/api/", "/media/", "/export"))
+    user = current_user()
+    wants_page = request.method == "GET" and not request.path.startswith(("/api/", "/media/", "/export"))
+    if request.endpoint not in ALLOW_ANONYMOUS and user is None:
         if wants_page and request.endpoint is not None:
             return redirect(url_for("auth.login", next=request.full_path.rstrip("?")))
         abort(401, "login required")
+    if user is not None and user.must_change_password and request.endpoint not in BEFORE_PASSWORD_CHANGE:
+        if wants_page and request.endpoint is not None:
+            return redirect(url_for("auth.change_password"))
+        abort(403, "change your one-time password first (/account/password)")
     if request.method in UNSAFE_METHODS and not _csrf_ok():
         abort(400, "missing or bad CSRF token")
     return None
@@ -120,22 +127,35 @@ def login():
     if request.method == "GET":
         return render_template("auth/login.html", error=None, next=safe_next(nxt) or "")
     cfg: Settings = current_app.config["PREFLAB"]
-    address, name = request.remote_addr or "?", request.form.get("username", "")[:128]
-    now = cfg.clock()
-    if login_limit.blocked(db.session(), address, name, now, cfg.login_window_seconds, cfg.login_attempts,
-                           cfg.login_attempts_per_name):  # fmt: skip
+    name = request.form.get("username", "")[:128]
+    user, refused = _checked(name, request.form.get("password", ""))
+    if refused:
         minutes = max(1, round(cfg.login_window_seconds / 60))
         error = f"Too many bad logins for this name; wait {minutes} minute{'s' * (minutes > 1)} and try again."
         return render_template("auth/login.html", error=error, next=safe_next(nxt) or ""), 429
-    user = check_login(db.session(), name, request.form.get("password", ""))
     if user is None:
-        db.write(login_limit.record_failure, address, name, now, cfg.login_window_seconds)
         return render_template("auth/login.html", error="Wrong name or password.", next=safe_next(nxt) or ""), 401
     session.clear()  # fresh session at login: no fixation, a new CSRF token
     session.permanent = True
     session["uid"], session["sv"] = user.id, user.session_version
     csrf_token()
     return redirect(safe_next(nxt) or _home(user))
+
+
+def _checked(name: str, password: str) -> tuple[Annotator | None, bool]:
+    """``(account, refused)`` for a password check through the database-backed limit (login and password
+    change alike): refused (429) when this address has used up its tries for the name, or when the name
+    has and the password is wrong; a wrong password is counted."""
+    cfg: Settings = current_app.config["PREFLAB"]
+    address, now = request.remote_addr or "?", cfg.clock()
+    blocked, over_name = login_limit.standing(db.session(), address, name, now, cfg.login_window_seconds,
+                                              cfg.login_attempts, cfg.login_attempts_per_name)  # fmt: skip
+    if blocked:
+        return None, True
+    user = check_login(db.session(), name, password)
+    if user is None:
+        db.write(login_limit.record_failure, address, name, now, cfg.login_window_seconds)
+    return user, user is None and over_name
 
 
 @bp.post("/logout")
@@ -162,19 +182,29 @@ def change_password():
     """Change my password (the current one first): every other session of the account ends."""
     user = current_user()
     assert user is not None and user.id is not None  # the login guard ran first
+    first = user.must_change_password
     if request.method == "GET":
-        return render_template("auth/password.html", error=None, done=False)
+        return render_template("auth/password.html", error=None, done=False, first=first)
     current, new = request.form.get("current", ""), request.form.get("new", "")
-    if check_login(db.session(), user.name, current) is None:
-        return render_template("auth/password.html", error="The current password is wrong.", done=False), 400
+    checked, refused = _checked(user.name, current)
+    if refused:
+        return render_template("auth/password.html", error="Too many wrong passwords; wait a minute and try again.",
+                               done=False, first=first), 429  # fmt: skip
+    if checked is None:
+        return render_template("auth/password.html", error="The current password is wrong.", done=False,
+                               first=first), 400  # fmt: skip
     if new != request.form.get("confirm", ""):
-        return render_template("auth/password.html", error="The two new passwords differ.", done=False), 400
+        return render_template("auth/password.html", error="The two new passwords differ.", done=False,
+                               first=first), 400  # fmt: skip
+    if new == current:
+        return render_template("auth/password.html", error="The new password must differ from the current one.",
+                               done=False, first=first), 400  # fmt: skip
     try:
         version = db.write(set_password, user.id, new)
     except ValueError as exc:
-        return render_template("auth/password.html", error=str(exc), done=False), 400
+        return render_template("auth/password.html", error=str(exc), done=False, first=first), 400
     session.clear()  # a fresh session on the new version: this browser stays logged in, no other does
     session.permanent = True
     session["uid"], session["sv"] = user.id, version
     csrf_token()
-    return render_template("auth/password.html", error=None, done=True)
+    return render_template("auth/password.html", error=None, done=True, first=False)

@@ -8,6 +8,11 @@ import math
 
 from flask import abort, request
 
+from app.store.validate import finite_json
+
+#: Deepest JSON body any route takes (a run's config is 3 levels).
+MAX_BODY_DEPTH = 32
+
 
 def _no_constant(name: str) -> float:
     raise ValueError(f"{name} is not allowed in JSON")
@@ -19,8 +24,12 @@ def json_body() -> dict:
         body = json.loads(request.get_data(cache=True) or b"null", parse_constant=_no_constant)
     except ValueError as exc:  # JSONDecodeError and the NaN refusal both
         abort(400, f"body must be a JSON object ({exc})" if "allowed" in str(exc) else "body must be a JSON object")
+    except RecursionError:  # '[' * 100000: the decoder gives up before the body's cap does (RELIABILITY 37)
+        abort(400, "body is nested too deeply")
     if not isinstance(body, dict):
         abort(400, "body must be a JSON object")
+    if not finite_json(body, MAX_BODY_DEPTH):  # nothing downstream (json.dumps of a config) may recurse on it
+        abort(400, f"body is nested too deeply (at most {MAX_BODY_DEPTH} levels)")
     return body
 
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import io
+from datetime import timedelta
+
 from flask import (
     Blueprint,
     Response,
@@ -82,7 +85,7 @@ def run_action(run_id: str, action: str):
     if action not in runs.TRANSITIONS:
         abort(404, "unknown action")
     try:
-        run = db.write(runs.change_status, run_id, action, _settings().clock())
+        run = db.write(runs.change_status, run_id, action, _settings().clock(), _settings().max_running_runs)
     except QueueError as exc:
         _refused(exc)
     return jsonify(runs.run_public(run))
@@ -138,7 +141,8 @@ def run_agreement():
     run_id = request.args.get("run")
     run = sess.get(Run, run_id) if run_id else None
     summary = agreement.agreement(agreement.label_rows(sess, run_id))
-    golds = gold.annotator_gold(sess, run)
+    s = _settings()
+    golds = gold.annotator_gold(sess, run, s.clock() - timedelta(seconds=s.undo_seconds))  # judged as assign judges
     rows = {r["annotator"]: r for r in summary["annotators"]}
     for name, g in golds.items():
         row = rows.setdefault(name, {"annotator": name, "labels": 0, "peer_agreement": None,
@@ -186,6 +190,9 @@ def add_user():
     name, role = body.get("name"), body.get("role", "annotator")
     if not isinstance(name, str) or not isinstance(role, str):
         abort(400, "name and role must be strings")
+    me = auth.current_user()
+    if role == "researcher" and not (me is not None and me.admin):
+        abort(403, "only the first researcher (an admin) may create researchers")
     try:
         password = db.write(users.create_user, name, role)
     except ValueError as exc:
@@ -215,7 +222,7 @@ def import_():
     upload = request.files.get("file")
     data = upload.read() if upload is not None else request.get_data()
     try:
-        result = import_jsonl(db.engine(), data.splitlines())
+        result = import_jsonl(db.engine(), lambda: io.BytesIO(data))  # lines one at a time, read twice
     except ImportFailed as exc:
         body = {"error": str(exc), "errors": [{"line": n, "message": m} for n, m in exc.errors]}
         return jsonify(body), 400

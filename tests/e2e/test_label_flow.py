@@ -67,7 +67,8 @@ def server(tmp_path, request):
 
     n_gold = getattr(request, "param", 0)
 
-    settings = Settings(instance_path=tmp_path / "instance", secret_key="e2e")
+    # A short undo window: qualification waits for it before judging the last gold answers (RELIABILITY 32).
+    settings = Settings(instance_path=tmp_path / "instance", secret_key="e2e", undo_seconds=4)
     app = create_app(settings)
     media = app.config["PREFLAB"].media_dir
     engine = db.make_engine(settings.resolved().database_url)
@@ -280,8 +281,8 @@ def test_keys_wait_for_watching_and_focused_controls_keep_their_keys(server, tmp
 @pytest.mark.parametrize("server", [2], indirect=True)
 def test_gold_pairs_come_first_and_an_empty_queue_says_why(server, tmp_path):
     """A new annotator's first pairs are the run's gold pairs (their ids give nothing away); then the
-    ordinary pairs they have not seen as gold; then the empty queue explains itself; "done for now"
-    reports how the check pairs went."""
+    ordinary pairs they have not seen as gold (once the gold answers can no longer change); then the empty
+    queue explains itself; "done for now" reports the day's labels and no gold numbers."""
     from playwright.sync_api import sync_playwright
 
     from app.store.queries import shown_swapped
@@ -330,7 +331,7 @@ def test_gold_pairs_come_first_and_an_empty_queue_says_why(server, tmp_path):
     assert not any(x.startswith("gold") for x in seen)
     # No learner reports for this run yet: the page says so instead of polling silently.
     assert reason == "starting" and why == "The learner is starting; new pairs come shortly.", (reason, why)
-    assert "Check pairs (known answer): 100 % of 2 as expected." in summary, summary
+    assert summary.startswith("Today: 4 labels") and "Check" not in summary, summary  # nothing points at gold
     assert progress == "Today: 4 labeled · 0 pairs left in the queue"  # not the originals of my gold pairs
     con = sqlite3.connect(server["db"])
     counted = con.execute("SELECT COUNT(*) FROM pairs WHERE labels_count = 1").fetchone()[0]

@@ -194,9 +194,9 @@ def test_a_clip_rendered_on_one_host_is_served_by_another(pg_url, tmp_path, clip
     assert transact(engine, finish_pair, pid, "w", names, 30, render_media, ["a.mp4", "b.mp4"])
     with Session(engine) as s:
         assert s.get(Pair, pid).render_status == "ready" and s.get(Clip, "a.mp4").data == clip_files[0].read_bytes()
-    password = transact(engine, create_user, "ann", "annotator")
+    password = transact(engine, create_user, "res", "researcher")  # file names: researchers only
     c = web.test_client()
-    assert login(c, type("A", (), {"name": "ann", "password": password})).status_code == 302
+    assert login(c, type("A", (), {"name": "res", "password": password})).status_code == 302
     assert not (web_media / "a.mp4").exists()
     with c.get("/media/a.mp4") as r:
         assert r.status_code == 200 and r.data == clip_files[0].read_bytes()
@@ -220,7 +220,7 @@ def test_web_processes_on_two_hosts_share_sessions_and_side_draws(pg_url, tmp_pa
     b = create_app(Settings(instance_path=tmp_path / "host-b", database_url=pg_url))
     key = a.config["PREFLAB"].secret_key
     assert key == b.config["PREFLAB"].secret_key == a.config["SECRET_KEY"] == b.config["SECRET_KEY"]
-    assert key != (tmp_path / "host-a" / "secret_key").read_text().strip()  # not the per-host file
+    assert not (tmp_path / "host-a" / "secret_key").exists()  # no per-host file
     assert [shown_swapped(key, 7, f"p{i}") for i in range(20)] == \
         [shown_swapped(b.config["PREFLAB"].secret_key, 7, f"p{i}") for i in range(20)]
     engine = a.extensions["preflab.engine"]

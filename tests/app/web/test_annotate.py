@@ -20,7 +20,7 @@ def test_next_pair_contract_and_204_when_empty(client_as, add_pairs):
     assert r.status_code == 200
     body = r.get_json()
     assert {"pair_id", "left_url", "right_url", "segment_length", "fps"} <= set(body)
-    assert body["pair_id"] == pid and body["left_url"] == "/media/a.mp4" and body["fps"] == 30
+    assert body["pair_id"] == pid and body["left_url"].startswith(f"/media/pair/{pid}/a") and body["fps"] == 30
     assert "true_rewards" not in r.get_data(as_text=True)  # humans never see rewards
 
 
@@ -165,7 +165,7 @@ def test_my_history_shows_what_i_pressed_as_shown_and_what_i_may_change(client_a
         assert a["choice"] == choice and a["left_url"] == left_url  # as it was shown to me
         assert a["response_ms"] == 4000
     assert [a["can_change"] for a in h["answers"]] == [True, True, False]  # undo window 20 s
-    assert h["today"] == {"labels_today": 3, "median_response_ms": 4000, "gold_answered": 0, "gold_accuracy": None}
+    assert h["today"] == {"labels_today": 3, "median_response_ms": 4000}  # no gold numbers (RELIABILITY 32)
     assert set(pressed) == set(ids)
     oldest = h["answers"][-1]["pair_id"]
     assert c.post(f"/api/pairs/{oldest}/undo", headers={"X-CSRFToken": c.csrf}).status_code == 409  # too late

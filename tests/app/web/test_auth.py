@@ -144,18 +144,24 @@ def test_secure_cookie_behind_tls(tmp_path):
     app.extensions["preflab.engine"].dispose()
 
 
-def test_secret_key_from_env_or_instance_file(tmp_path, monkeypatch):
-    """RELIABILITY 6: never a constant; generated once per instance, 0600."""
+def test_secret_key_from_env_or_the_database(tmp_path, monkeypatch):
+    """RELIABILITY 6, 33: never a constant; generated once per deployment (database), whatever the
+    instance folder; an older release's instance file seeds it, so an upgrade logs nobody out."""
     monkeypatch.delenv("SECRET_KEY", raising=False)
-    a = create_app({"instance_path": tmp_path / "i1"})
-    b = create_app({"instance_path": tmp_path / "i1"})
-    c = create_app({"instance_path": tmp_path / "i2"})
+    db_url = f"sqlite:///{tmp_path / 'shared.sqlite'}"
+    a = create_app({"instance_path": tmp_path / "i1", "database_url": db_url})
+    b = create_app({"instance_path": tmp_path / "i2", "database_url": db_url})  # another instance folder
+    c = create_app({"instance_path": tmp_path / "i3"})  # another database: another deployment
     assert a.secret_key == b.secret_key != c.secret_key and len(a.secret_key) >= 32
-    assert (tmp_path / "i1" / "secret_key").stat().st_mode & 0o777 == 0o600
+    assert not (tmp_path / "i1" / "secret_key").exists()
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "secret_key").write_text("key-of-an-older-release\n")
+    old = create_app({"instance_path": tmp_path / "old"})
+    assert old.secret_key == "key-of-an-older-release"
     monkeypatch.setenv("SECRET_KEY", "from-env")
-    d = create_app({"instance_path": tmp_path / "i3"})
-    assert d.secret_key == "from-env" and not (tmp_path / "i3" / "secret_key").exists()
-    for x in (a, b, c, d):
+    d = create_app({"instance_path": tmp_path / "i1", "database_url": db_url})
+    assert d.secret_key == "from-env"
+    for x in (a, b, c, d, old):
         x.extensions["preflab.engine"].dispose()
 
 

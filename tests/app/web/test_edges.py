@@ -89,7 +89,9 @@ def test_26_login_limit_is_per_address_and_name_and_per_name_in_the_database(tmp
     assert attempt(a, "ann", pw, "10.0.0.2").status_code == 302  # ann from elsewhere: 3 < 5 for the name
     for ip in ("10.0.0.3", "10.0.0.4"):
         assert attempt(a, "ann", "bad", ip).status_code == 401
-    assert attempt(b, "ann", pw, "10.0.0.9").status_code == 429  # 5 bad for the name, from any address
+    # 5 bad for the name from any address: a wrong password now answers 429, the right one still passes (36)
+    assert attempt(b, "ann", "bad", "10.0.0.9").status_code == 429
+    assert attempt(b, "ann", pw, "10.0.0.9").status_code == 302
     clock.advance(61)
     assert attempt(b, "ann", pw, "10.0.0.1").status_code == 302
     with Session(a.extensions["preflab.engine"]) as s:
@@ -213,11 +215,14 @@ def test_29_sides_are_shown_in_random_order_and_mapped_back_once(client_as, add_
         from app.store.models import Pair
 
         clips = {p.id: (p.left_clip, p.right_clip) for p in s.exec(select(Pair)).scalars()}
+    media = app.config["PREFLAB"].media_dir
     pressed, shown = {}, {}
     for i in range(n):
         body = c.get("/api/pairs/next").get_json()
         pid = body["pair_id"]
-        shown[pid] = body["left_url"].rsplit("/", 1)[1] != clips[pid][0]  # the learner's right clip is on the left
+        # URLs name nothing (RELIABILITY 32): which clip is on the left is read off the bytes served there
+        with c.get(body["left_url"]) as clip:
+            shown[pid] = clip.data != (media / clips[pid][0]).read_bytes()
         pressed[pid] = ("left", "right", "equal")[i % 3]
         assert c.post(f"/api/pairs/{pid}/label", json={"choice": pressed[pid]},
                       headers={"X-CSRFToken": c.csrf}).get_json()["choice"] == pressed[pid]  # fmt: skip

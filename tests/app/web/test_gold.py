@@ -45,7 +45,7 @@ CLEAR = [(10.0, 1.0), (1.0, 10.0), (9.0, 0.5), (0.2, 8.0), (7.0, 0.1), (0.0, 6.0
 TOSS_UPS = [(5.0, 5.1), (4.0, 4.2)]
 
 
-def test_new_annotators_see_gold_first_and_count_only_once_they_pass(app, client_as, add_pairs, rows):
+def test_new_annotators_see_gold_first_and_count_only_once_they_pass(app, client_as, add_pairs, rows, clock):
     ids = add_pairs(8, gold_first=5)
     _returns(app, ids, CLEAR + TOSS_UPS)
     good, bad = client_as(name="good"), client_as(name="bad")
@@ -60,7 +60,10 @@ def test_new_annotators_see_gold_first_and_count_only_once_they_pass(app, client
         _answer(app, good, pair["pair_id"], truth if i else {"left": "right", "right": "left"}[truth])  # 4 of 5
     # The five clearest relative margins were copied (ties by id: the second 10-vs-1 pair lost), no toss-up.
     assert {o for o, _ in _gold(app).values()} == {ids[0], *ids[2:6]}
-    assert good.get("/api/me/history").json["today"]["gold_accuracy"] == 0.8
+    # Judged once the answers can no longer change (RELIABILITY 32): until then, nothing of the run.
+    assert good.get("/api/pairs/next").status_code == 204
+    assert good.get("/api/queue/why").json["reason"] == "checking"
+    clock.advance(21)
     # Passed: now ordinary pairs, never one whose gold copy I answered.
     pair = _next(good)
     assert pair["pair_id"] not in _gold(app) and pair["pair_id"] not in seen
@@ -70,6 +73,7 @@ def test_new_annotators_see_gold_first_and_count_only_once_they_pass(app, client
     for _ in range(2):
         p = _next(bad)
         _answer(app, bad, p["pair_id"], {"left": "right", "right": "left"}[_gold(app)[p["pair_id"]][1]])
+    clock.advance(21)
     assert bad.get("/api/pairs/next").status_code == 204
     why = bad.get("/api/queue/why").json
     assert why["reason"] == "not_qualified" and "0 of 2" in why["message"]
@@ -112,7 +116,9 @@ def test_gold_keeps_coming_at_the_run_rate(app, client_as, add_pairs, send, cloc
         kinds.append(pair["pair_id"] in gold)
         originals.append(gold[pair["pair_id"]][0] if kinds[-1] else pair["pair_id"])
         _answer(app, ann, pair["pair_id"], gold[pair["pair_id"]][1] if kinds[-1] else "left")
-        clock.advance(11)  # new gold is looked for at most every 10 s (gold.SCAN_EVERY_S)
+        # new gold is looked for at most every 10 s (gold.SCAN_EVERY_S); a gold answer counts once its
+        # 20 s undo window has closed (RELIABILITY 32)
+        clock.advance(21)
     assert kinds[0]  # the qualification pair
     assert 6 <= sum(kinds[1:]) <= 17  # about half of the 23 after it (a keyed draw, fixed by the secret)
     assert len(set(originals)) == 24  # never the same segments twice, as gold or not

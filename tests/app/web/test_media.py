@@ -14,7 +14,7 @@ def media(app, add_pairs):
 
 
 def test_clip_served_with_range(client_as, media):
-    c = client_as()
+    c = client_as("researcher")  # the files' own names are for researchers; annotators' names: test_gate.py
     full = c.get("/media/a.mp4")
     assert full.status_code == 200 and full.mimetype == "video/mp4"
     size = len(full.data)
