@@ -178,6 +178,10 @@ class LoopConfig:
     """SAC updates right after the critic reset that follows pre-training (PEBBLE)."""
     eval_pairs: int = 256
     """Held-out oracle-labeled pairs drawn at each session to measure reward-model accuracy."""
+    eval_every: int = 10_000
+    """Env steps between deterministic evaluations, plus one at the end (B-Pref ``eval_frequency``); 0: none."""
+    eval_episodes: int = 10
+    """Episodes per evaluation, mean action on the true reward (B-Pref ``num_eval_episodes``); at most 100."""
     checkpoint_every: int = 10_000
     """Env steps between checkpoints (used when the loop runs under the app)."""
     checkpoint_keep: int = 3
@@ -257,6 +261,7 @@ def preset(name: str, env: str) -> RunConfig:
     sac = SACConfig(hidden_dim=256, hidden_depth=2, batch_size=256, lr=3e-4 if metaworld else 5e-4)
     loop = LoopConfig(
         env=env, steps=50_000, unsup_steps=5000, feedback_every=4000, budget=100, queries_per_session=10,
+        eval_every=5000,  # ten points on the curve; 10 DMC episodes take ~10 s, a 50k-step run ~1000 s
     )
     return RunConfig(loop=loop, sac=sac, reward=replace(reward, **CPU_REWARD_NETS),
                      semi=SemiConfig(semi_mu=CPU_SEMI_MU))

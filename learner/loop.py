@@ -19,8 +19,9 @@ import torch
 
 from learner.config import RunConfig, schedule_updates
 from learner.envs import make_env
+from learner.evaluate import Evaluator, eval_seeds
 from learner.loop_state import restore, save
-from learner.metrics import MetricsSink, NullSink
+from learner.metrics import MetricsSink, NullSink, jsonable, nan_to_none
 from learner.person import BackgroundFit, queue_running_dry, take_back_withdrawn
 from learner.queries import select_queries
 from learner.replay import ReplayBuffer
@@ -112,6 +113,10 @@ class Learner:
         self.unfitted = 0  # answers not yet used by a fit
         self.recent_returns: list[float] = []  # last 10 episodes: B-Pref scales skip/equal thresholds by them
         self.last_accuracy = math.nan
+        self.last_eval_step = -1  # env step of the newest evaluation (checkpointed: no repeat on resume)
+        self.evaluator: Evaluator | None = None  # built at the first evaluation
+        if lc.eval_every:  # a bad eval_episodes fails here, not at the first evaluation
+            eval_seeds(lc.seed, lc.eval_episodes)
         self.obs = self.env.reset(seed=lc.seed)
         self.timings = {"update": 0.0, "feedback": 0.0, "env": 0.0}
         self._fit_job: BackgroundFit | None = None  # fit_in_background: the fit running now
@@ -274,7 +279,7 @@ class Learner:
         else:
             info = self.train_reward() if due else None
         if info is not None:
-            self.sink.write({"event": "feedback", "env_step": s, **_jsonable(info)})
+            self.sink.write({"event": "feedback", "env_step": s, **jsonable(info)})
             if first:
                 self._after_first_fit()
 
@@ -291,7 +296,7 @@ class Learner:
             first = self.fits == 0
             info = self._start_or_finish_background_fit(due=False)
             if info is not None:
-                self.sink.write({"event": "feedback", "env_step": self.step_count, **_jsonable(info)})
+                self.sink.write({"event": "feedback", "env_step": self.step_count, **jsonable(info)})
                 if first:
                     self._after_first_fit()
 
@@ -327,7 +332,7 @@ class Learner:
             self.sink.write({
                 "event": "episode", "env_step": self.step_count, "episode": self.episode,
                 "episode_return": self.episode_return, "success": float(self.episode_success),
-                "labels_used": self.labels_used, "reward_accuracy": _nan_to_none(self.last_accuracy),
+                "labels_used": self.labels_used, "reward_accuracy": nan_to_none(self.last_accuracy),
             })
             self.recent_returns = [*self.recent_returns[-9:], self.episode_return]
             self.episode += 1
@@ -337,6 +342,20 @@ class Learner:
         self.timings["feedback"] += t1 - t0
         self.timings["update"] += t2 - t1
         self.timings["env"] += t3 - t2
+        if lc.eval_every and self.step_count % lc.eval_every == 0:
+            self.evaluate()
+
+    def evaluate(self) -> dict:
+        """Score the policy's mean action on the evaluation episodes (learner.evaluate), reading the actor
+        only: training goes on exactly as without it. Writes and returns the ``eval`` record."""
+        t0, lc = time.perf_counter(), self.cfg.loop
+        self.evaluator = self.evaluator or Evaluator(lc.env, lc.seed, lc.eval_episodes)
+        record = {"event": "eval", "env_step": self.step_count, "labels_used": self.labels_used,
+                  **self.evaluator.run(lambda obs: self.agent.act(obs, deterministic=True))}  # fmt: skip
+        self.sink.write(record)
+        self.last_eval_step = self.step_count
+        self.timings["eval"] = self.timings.get("eval", 0.0) + time.perf_counter() - t0  # .get: old checkpoints
+        return record
 
     def run(self, steps: int | None = None, progress: Callable[[int], None] | None = None,
             should_stop: Callable[[], bool] | None = None) -> None:
@@ -356,6 +375,8 @@ class Learner:
                 self.save_checkpoint()
         if self.step_count >= self.cfg.loop.steps:
             self.finish_background_fit()  # the run is over: its last answers still reach the model
+            if self.cfg.loop.eval_every and self.last_eval_step != self.step_count:
+                self.evaluate()  # the final evaluation, unless the last step had one
         if self.checkpoint_dir is not None:
             self.save_checkpoint()
 
@@ -377,21 +398,3 @@ class Learner:
         if path is not None:
             restore(learner, path)
         return learner
-
-
-def _nan_to_none(x: float) -> float | None:
-    return None if isinstance(x, float) and math.isnan(x) else x
-
-
-def _jsonable(info: dict) -> dict:
-    """Metric values as JSON-ready numbers and lists (numpy arrays and NaN included)."""
-    out = {}
-    for k, v in info.items():
-        if isinstance(v, np.ndarray):
-            v = v.tolist()
-        elif isinstance(v, np.generic):
-            v = v.item()
-        if isinstance(v, (dict, list)) and k in ("iterations", "teacher_fit"):
-            continue  # nested per-round detail stays out of the flat metrics stream
-        out[k] = _nan_to_none(v) if isinstance(v, float) else v
-    return out

@@ -32,6 +32,7 @@ class Learner(Protocol):
     step_count: int
     episode_return: float
     episode_success: bool
+    last_eval_step: int
     obs: np.ndarray
 
 _COUNTERS = ("step_count", "episode", "labels_asked", "labels_used", "sessions", "fits", "unfitted",
@@ -71,7 +72,8 @@ def save(learner: Learner, root: str | Path) -> Path:
     state = {name: getattr(learner, name) for name in _COUNTERS}
     state.update({
         "pending_ids": pending_ids, "labeled_ids": list(learner.labeled_ids),
-        "labels_withdrawn": learner.labels_withdrawn, "rng": learner.rng.bit_generator.state,
+        "labels_withdrawn": learner.labels_withdrawn, "last_eval_step": learner.last_eval_step,
+        "rng": learner.rng.bit_generator.state,
         "oracle_rng": learner.oracle.rng.bit_generator.state, "teacher": learner.teacher.state_dict(),
         "entropy_stats": vars(learner.entropy_reward.stats), "config": learner.cfg.as_dict(),
     })
@@ -102,6 +104,7 @@ def restore(learner: Learner, path: str | Path) -> None:
     # Checkpoints from before withdrawals existed: ids unknown, so nothing there can be withdrawn.
     learner.labeled_ids = list(state.get("labeled_ids", [""] * len(learner.labels)))
     learner.labels_withdrawn = int(state.get("labels_withdrawn", 0))
+    learner.last_eval_step = int(state.get("last_eval_step", -1))  # older checkpoints: none recorded
     learner.last_accuracy = float("nan") if state["last_accuracy"] is None else state["last_accuracy"]
     learner.rng.bit_generator.state = state["rng"]
     learner.oracle.rng.bit_generator.state = state["oracle_rng"]

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Protocol
+
+import numpy as np
 
 
 class MetricsSink(Protocol):
@@ -46,3 +49,22 @@ class JsonlSink:
     def close(self) -> None:
         """Close the file."""
         self._f.close()
+
+
+def nan_to_none(x: float) -> float | None:
+    """None for NaN (JSON has no NaN), anything else as it is."""
+    return None if isinstance(x, float) and math.isnan(x) else x
+
+
+def jsonable(info: dict) -> dict:
+    """Metric values as JSON-ready numbers and lists (numpy arrays and NaN included)."""
+    out = {}
+    for k, v in info.items():
+        if isinstance(v, np.ndarray):
+            v = v.tolist()
+        elif isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, (dict, list)) and k in ("iterations", "teacher_fit"):
+            continue  # nested per-round detail stays out of the flat metrics stream
+        out[k] = nan_to_none(v) if isinstance(v, float) else v
+    return out

@@ -146,11 +146,20 @@ async function refresh() {
       points = points.concat(data);
       lastMetric = data[data.length - 1].id;
     }
-    const col = (k) => points.map((p) => p[k]);
-    lineChart($("plot-return-steps"), col("env_step"), col("episode_return"));
-    lineChart($("plot-return-labels"), col("labels_used"), col("episode_return"));
-    lineChart($("plot-success"), col("env_step"), col("success"), [0, 1]);
-    lineChart($("plot-accuracy"), col("labels_used"), col("reward_accuracy"), [0, 1]);
+    // Returns and success from the deterministic evaluations once there are any (as B-Pref reports them),
+    // else from training episodes; feedback rows carry no return and are left out of those plots.
+    const evals = points.filter((p) => p.kind === "eval");
+    const curve = evals.length ? evals : points.filter((p) => p.kind !== "eval" && p.episode_return !== null);
+    const of = (rows, k) => rows.map((p) => p[k]);
+    const what = evals.length ? "Evaluation return (mean action)" : "Training-episode return";
+    $("cap-return-steps").textContent = `${what} vs env steps`;
+    $("cap-return-labels").textContent = `${what} vs labels`;
+    $("cap-success").textContent = `${evals.length ? "Evaluation" : "Training-episode"} success rate vs env steps`;
+    lineChart($("plot-return-steps"), of(curve, "env_step"), of(curve, "episode_return"));
+    lineChart($("plot-return-labels"), of(curve, "labels_used"), of(curve, "episode_return"));
+    lineChart($("plot-success"), of(curve, "env_step"), of(curve, "success"), [0, 1]);
+    const fits = points.filter((p) => p.kind !== "eval");
+    lineChart($("plot-accuracy"), of(fits, "labels_used"), of(fits, "reward_accuracy"), [0, 1]);
     const pseudo = await api("GET", `/api/runs/${encodeURIComponent(selected)}/pseudo`);
     const round = pseudo.status === 200 && pseudo.data.length ? pseudo.data[pseudo.data.length - 1] : null;
     barChart($("plot-pseudo"), round ? round.histogram.edges : [], round ? round.histogram.counts : [], round ? round.threshold : 1);

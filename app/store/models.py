@@ -180,6 +180,7 @@ class Metric(SQLModel, table=True):
 
     id: int | None = Field(default=None, primary_key=True)
     run_id: str = Field(foreign_key="runs.id", index=True)
+    kind: str = "train"  # "train": a training episode or a feedback session; "eval": a deterministic evaluation
     env_step: int
     labels_used: int = 0
     episode_return: float | None = None

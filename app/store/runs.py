@@ -185,6 +185,7 @@ def metrics_after(s: Session, run_id: str, after_id: int = 0, limit: int = 5000)
     return [
         {
             "id": m.id,
+            "kind": m.kind,
             "env_step": m.env_step,
             "labels_used": m.labels_used,
             "episode_return": m.episode_return,

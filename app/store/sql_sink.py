@@ -83,13 +83,15 @@ class SQLSink:
         event = rec.get("event")
         step = int(rec.get("env_step", 0) or 0)
         run_values: dict = {"updated_at": now}
-        if event in ("episode", "feedback"):
+        if event in ("episode", "feedback", "eval"):
             s.add(
                 Metric(
                     run_id=self.run_id,
+                    kind="eval" if event == "eval" else "train",
                     env_step=step,
                     labels_used=int(rec.get("labels_used", 0) or 0),
-                    episode_return=_num(rec.get("episode_return")),
+                    # an evaluation's return is the mean over its episodes of the mean action (learner.evaluate)
+                    episode_return=_num(rec.get("return" if event == "eval" else "episode_return")),
                     success=_num(rec.get("success")),
                     reward_accuracy=_num(rec.get("reward_accuracy")),
                     created_at=now,

@@ -1,7 +1,9 @@
 """`preflab bench loop`: full PEBBLE(+SSL) runs in oracle mode, several (method, seed) runs in parallel.
 
-Writes ``metrics.jsonl`` (one record per episode and per feedback session, tagged with method and
-seed), ``summary.json`` (final returns, labels, throughput per run and per method) and ``curves.png``.
+Writes ``metrics.jsonl`` (one record per episode, feedback session and evaluation, tagged with method
+and seed), ``summary.json`` (evaluation curves, final scores and AUC, labels, throughput per run; mean and
+IQM with CIs and Δ vs pebble per method), ``eval.png`` (evaluation curves) and ``curves.png`` (training
+episodes).
 Runs that share one invocation share the machine, so their throughput ratios are measured fairly.
 """
 
@@ -18,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from learner.bench.plots import plot_curves
+from learner.bench.eval_stats import method_stats, run_eval
+from learner.bench.plots import plot_curves, plot_eval
 from learner.bench.runner import Runner
 from learner.config import RunConfig, apply_overrides, preset
 from learner.envs import ENVS
@@ -65,12 +68,15 @@ def _worker(cfg: RunConfig) -> dict:
 
         learner.run(progress=tick)
         wall = time.perf_counter() - t0
+        eval_s = learner.timings.get("eval", 0.0)
         sink.close()
         records = [json.loads(line) for line in part.read_text().splitlines()]
     acc = learner.last_accuracy
     return {
         "method": cfg.loop.method, "seed": cfg.loop.seed, "steps": learner.step_count,
-        "wall_s": wall, "steps_per_s": learner.step_count / wall, "labels_used": learner.labels_used,
+        # Throughput leaves the evaluation episodes out: they cost every method alike and are not training.
+        "wall_s": wall, "eval_s": eval_s, "steps_per_s": learner.step_count / (wall - eval_s),
+        "labels_used": learner.labels_used,
         "reward_accuracy": None if acc != acc else acc, "timings_s": learner.timings,  # NaN is not JSON
         "records": records,
     }
@@ -116,10 +122,15 @@ def _summarise(records: list[dict], runs: list[dict]) -> dict:
         last = mine[-5:]
         sessions = [r for r in records if r.get("event") == "feedback" and r["method"] == run["method"]
                     and r["seed"] == run["seed"]]  # fmt: skip
+        evals = [r for r in records if r.get("event") == "eval" and r["method"] == run["method"]
+                 and r["seed"] == run["seed"]]  # fmt: skip
         per_run.append({
             **run,
-            "final_return": float(np.mean([r["episode_return"] for r in last])) if last else None,
-            "final_success": float(np.mean([r["success"] for r in last])) if last else None,
+            # final_return / final_success: the final deterministic evaluation's (B-Pref); train_*: the
+            # mean of the last 5 training episodes (sampled actions), what final_* meant before.
+            **run_eval(evals),
+            "train_final_return": float(np.mean([r["episode_return"] for r in last])) if last else None,
+            "train_final_success": float(np.mean([r["success"] for r in last])) if last else None,
             # What the reward learner did at each feedback session (pseudo-labels: distinct unlabeled pairs
             # kept and their agreement with the true reward; train accuracy after the session's fit).
             "sessions": [{k: s.get(k) for k in ("env_step", "labels_used", "pseudo_labels", "pseudo_label_accuracy",
@@ -127,6 +138,7 @@ def _summarise(records: list[dict], runs: list[dict]) -> dict:
                                                "reward_accuracy")} for s in sessions],
         })
     by_method: dict[str, dict] = {}
+    stats = method_stats(per_run)
     for m in dict.fromkeys(r["method"] for r in per_run):
         rs = [r for r in per_run if r["method"] == m]
         finals = [r["final_return"] for r in rs if r["final_return"] is not None]
@@ -134,8 +146,11 @@ def _summarise(records: list[dict], runs: list[dict]) -> dict:
             "steps_per_s": float(np.mean([r["steps_per_s"] for r in rs])),
             "final_return_mean": float(np.mean(finals)) if finals else None,
             "final_return_std": float(np.std(finals)) if finals else None,
-            "final_success_mean": float(np.mean([r["final_success"] or 0.0 for r in rs])),
+            "final_success_mean": _mean([r["final_success"] for r in rs]),  # None for dm_control
+            "train_final_return_mean": _mean([r["train_final_return"] for r in rs]),
+            "train_final_success_mean": _mean([r["train_final_success"] for r in rs]),
             "labels_used": int(np.mean([r["labels_used"] for r in rs])),
+            **stats.get(m, {}),
         }
     summary: dict = {"runs": per_run, "methods": by_method}
     if "sac" in by_method:
@@ -144,10 +159,15 @@ def _summarise(records: list[dict], runs: list[dict]) -> dict:
     return summary
 
 
+def _mean(values: list) -> float | None:
+    kept = [v for v in values if v is not None]
+    return float(np.mean(kept)) if kept else None
+
+
 def bench_loop(env: str, methods: list[str], steps: int, budget: int | None, seeds: list[int], out: str | Path,
                preset_name: str = "cpu", overrides: list[str] | None = None, jobs: int = 0,
                show_progress: bool = True, runner: Runner | None = None) -> dict:
-    """Run every (method, seed) and write metrics.jsonl, summary.json and curves.png into ``out``:
+    """Run every (method, seed) and write metrics.jsonl, summary.json, eval.png and curves.png into ``out``:
     in a local pool of ``jobs`` processes, or through ``runner`` (Ray). Runs that fail are named in
     the RuntimeError raised after the files are written from the runs that finished."""
     out = Path(out)
@@ -180,6 +200,8 @@ def bench_loop(env: str, methods: list[str], steps: int, budget: int | None, see
     os.replace(tmp, out / "summary.json")
     key = "success" if ENVS[env].family == "metaworld" else "episode_return"
     plot_curves(records, out / "curves.png", title=f"{env} ({preset_name} preset)", key=key)
+    plot_eval(records, out / "eval.png", title=f"{env} ({preset_name} preset), evaluation",
+              success=ENVS[env].family == "metaworld")  # fmt: skip
     if failures:
         raise RuntimeError(f"{len(failures)} of {len(runs)} runs failed (the rest are in {out}): "
                            + "; ".join(failures))  # fmt: skip

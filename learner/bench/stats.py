@@ -1,4 +1,4 @@
-"""Paired comparisons over seeds: means, bootstrap 95 % CIs of paired differences, and the tables.
+"""Comparisons over seeds: bootstrap 95 % CIs of a statistic and of paired differences, and the tables.
 
 Every method sees the same split, labels and initial weights at a given (budget, seed), so a
 method is compared with the baseline seed by seed: the CI is of the mean of per-seed differences,
@@ -8,25 +8,35 @@ resampling seeds with replacement. A method "beats" the baseline only when that 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
 BOOTSTRAP = 10_000
 
 
+def bootstrap_ci(v: np.ndarray, statistic: Callable[..., np.ndarray] = np.mean,
+                 level: float = 0.95, rng: np.random.Generator | None = None,
+                 n_boot: int = BOOTSTRAP) -> tuple[float, float, float]:  # fmt: skip
+    """``statistic(v, axis)`` over seeds and its percentile-bootstrap CI, resampling seeds with
+    replacement; NaNs are dropped, and one value has no CI."""
+    v = np.asarray(v, np.float64)
+    v = v[~np.isnan(v)]
+    if len(v) == 0:
+        return math.nan, math.nan, math.nan
+    if len(v) == 1:
+        return float(statistic(v, axis=0)), math.nan, math.nan
+    rng = rng if rng is not None else np.random.default_rng(0)
+    stats = statistic(v[rng.integers(0, len(v), size=(n_boot, len(v)))], axis=1)
+    lo, hi = np.quantile(stats, [(1 - level) / 2, (1 + level) / 2])
+    return float(statistic(v, axis=0)), float(lo), float(hi)
+
+
 def paired_ci(a: np.ndarray, b: np.ndarray, level: float = 0.95, rng: np.random.Generator | None = None,
               n_boot: int = BOOTSTRAP) -> tuple[float, float, float]:  # fmt: skip
     """Mean of ``a - b`` over paired seeds and its percentile-bootstrap CI; NaN pairs are dropped."""
     d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
-    d = d[~np.isnan(d)]
-    if len(d) == 0:
-        return math.nan, math.nan, math.nan
-    if len(d) == 1:
-        return float(d[0]), math.nan, math.nan
-    rng = rng if rng is not None else np.random.default_rng(0)
-    means = d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return float(d.mean()), float(lo), float(hi)
+    return bootstrap_ci(d, np.mean, level, rng, n_boot)
 
 
 def by_seed(rows: list[dict], method: str, labels: int, key: str) -> dict[int, float]:
@@ -88,4 +98,4 @@ def summarise(rows: list[dict], key: str) -> dict[tuple[str, int], tuple[float, 
 
 def mean_ci(v: np.ndarray, rng: np.random.Generator | None = None) -> tuple[float, float, float]:
     """Mean and percentile-bootstrap 95 % CI of ``v`` over seeds (for bands in plots)."""
-    return paired_ci(np.asarray(v, np.float64), np.zeros(len(v)), rng=rng)
+    return bootstrap_ci(v, np.mean, rng=rng)

@@ -21,7 +21,7 @@ QUICK = quick_config()
 TINY_LOOP = ["--set", "seed_steps=50", "--set", "unsup_steps=50", "--set", "feedback_every=100",
              "--set", "segment_length=10", "--set", "hidden_dim=16", "--set", "batch_size=16",
              "--set", "reward_hidden_dim=16", "--set", "reward_updates=10",
-             "--set", "reward_update_epochs=0", "--set", "eval_pairs=16"]  # fmt: skip
+             "--set", "reward_update_epochs=0", "--set", "eval_pairs=16", "--set", "eval_episodes=1"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")

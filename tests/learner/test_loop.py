@@ -1,11 +1,14 @@
-"""The PEBBLE loop on a tiny config: schedule, budget, relabeling, determinism, memory budget."""
+"""The PEBBLE loop on a tiny config: schedule, budget, relabeling, determinism, evaluation, memory budget."""
 
 import math
 
 import numpy as np
 import pytest
+import torch
 
 from learner.config import apply_overrides, preset
+from learner.envs import make_env
+from learner.evaluate import eval_seeds
 from learner.loop import Learner
 from learner.metrics import ListSink
 
@@ -13,7 +16,7 @@ TINY = [
     "steps=700", "seed_steps=100", "unsup_steps=100", "feedback_every=150", "budget=25",
     "queries_per_session=10", "segment_length=10", "hidden_dim=16", "batch_size=32",
     "reward_hidden_dim=16", "reward_hidden_depth=1", "reward_updates=20", "reward_update_epochs=0", "eval_pairs=32",
-    "threads=1",
+    "threads=1", "eval_episodes=1",  # the cpu preset's eval_every: only the final evaluation, one episode
 ]
 
 
@@ -62,6 +65,62 @@ def test_same_seed_same_run():
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
     episodes = [r for r in runs[0][0] if r["event"] == "episode"]
     assert len(episodes) == 1 and math.isfinite(episodes[0]["episode_return"])
+
+
+def test_evaluation_leaves_training_as_it_was(tmp_path):
+    runs = {}
+    for every in (0, 150):
+        sink = ListSink()
+        learner = Learner(tiny("steps=400", f"eval_every={every}"), sink=sink, checkpoint_dir=tmp_path / str(every))
+        learner.run()
+        runs[every] = (sink.records, learner, torch.get_rng_state())
+    (plain, a, torch_a), (with_eval, b, torch_b) = runs[0], runs[150]
+    evals = [r for r in with_eval if r["event"] == "eval"]
+    assert [r["env_step"] for r in evals] == [150, 300, 400]  # every 150 steps, and once at the end
+    assert all(r["episodes"] == 1 and math.isfinite(r["return"]) and "success" not in r for r in evals)
+    assert [r["labels_used"] for r in evals] == [0, 10, 20]  # sessions at 200 and 350
+    assert not [r for r in plain if r["event"] == "eval"]
+    assert [r for r in with_eval if r["event"] != "eval"] == plain  # episodes and sessions, value for value
+    for p, q in zip(a.agent.actor.parameters(), b.agent.actor.parameters(), strict=True):
+        assert torch.equal(p, q)
+    assert a.agent.updates == b.agent.updates and a.rng.bit_generator.state == b.rng.bit_generator.state
+    assert torch.equal(torch_a, torch_b)
+    np.testing.assert_array_equal(a.buffer.obs[:400], b.buffer.obs[:400])
+    np.testing.assert_array_equal(a.buffer.rewards[:400], b.buffer.rewards[:400])
+    # A finished run resumed from its last checkpoint does not evaluate the last step again.
+    sink = ListSink()
+    Learner.resume(tiny("steps=400", "eval_every=150"), tmp_path / "150", sink=sink).run()
+    assert not [r for r in sink.records if r["event"] == "eval"]
+
+
+def test_evaluation_plays_the_actors_mean_action():
+    learner = Learner(tiny("method=sac"))
+    learner.run(300)  # some SAC updates: the actor is not its initial self
+    rec = learner.evaluate()
+    env = make_env("cartpole_swingup", seed=0)
+    obs, total, done = env.reset(seed=eval_seeds(0, 1)[0]), 0.0, False
+    sampled_differs = False
+    while not done:
+        with torch.no_grad():
+            mu, _ = learner.agent.actor.net(torch.as_tensor(obs)[None]).chunk(2, dim=-1)  # (1, A) each
+        action = torch.tanh(mu)[0].numpy()
+        sampled_differs |= not np.allclose(learner.agent.act(obs), action)
+        res = env.step(action)
+        total, obs, done = total + res.reward, res.obs, res.truncated or res.terminated
+    assert rec["return"] == pytest.approx(total, rel=1e-9) and rec["return_std"] == 0.0
+    assert sampled_differs  # sampling would have been a different policy
+    assert learner.last_eval_step == 300 and learner.timings["eval"] > 0
+
+
+def test_every_method_of_a_run_seed_is_evaluated_on_the_same_episodes():
+    pebble, sac = Learner(tiny()), Learner(tiny("method=sac"))
+    assert pebble.evaluator is None  # nothing is built until the first evaluation
+    # Untrained, both actors are the seed's initial weights: the same episodes give the same record.
+    assert pebble.evaluate() == sac.evaluate()
+    assert pebble.evaluator.seeds == sac.evaluator.seeds == eval_seeds(0, 1)
+    with pytest.raises(ValueError, match="eval_episodes must be in 1..100"):
+        Learner(tiny("eval_episodes=0"))
+    Learner(tiny("eval_episodes=0", "eval_every=0"))  # evaluation off: any count will do
 
 
 def test_a_buffer_that_cannot_fit_is_refused_before_allocation():

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlmodel import Session
 
 from app.runtime.human_teacher import HumanTeacher, OracleSQLTeacher, SQLTeacher, mean_y
@@ -355,3 +355,19 @@ def test_heartbeat_schedule_reaches_the_run_row(engine, run):
     with Session(engine) as s:
         r = s.get(Run, run)
         assert (r.next_ask_step, r.steps_per_s) == (None, None)
+
+
+def test_sql_sink_keeps_evaluations_apart_from_training_episodes(engine, run):
+    """Issue 24: the live run records the learner's deterministic evaluations; the dashboard plots those."""
+    from app.store.models import Metric
+    from app.store.runs import metrics_after
+
+    sink = SQLSink(engine, run)
+    sink.write({"event": "episode", "env_step": 1000, "episode_return": 12.5, "success": 0.0, "labels_used": 0})
+    sink.write({"event": "eval", "env_step": 1000, "labels_used": 0, "return": 80.25, "return_std": 3.0,
+                "episodes": 10, "success": 0.4})  # fmt: skip
+    with Session(engine) as s:
+        points = metrics_after(s, run)
+        assert [(p["kind"], p["episode_return"], p["success"]) for p in points] == [
+            ("train", 12.5, 0.0), ("eval", 80.25, 0.4)]
+        assert s.exec(select(func.count()).select_from(Metric)).scalar_one() == 2
