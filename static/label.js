@@ -20,6 +20,7 @@ let undoTimer = 0;
 let emptyTimer = 0;
 let briefed = sessionStorage.getItem("preflab.briefed") || ""; // the task last shown in full this session
 let paused = false; // "done for now": no answers, no polling until Continue
+let focused = true; // the window has the focus (blur / focus events)
 
 async function api(method, url, body) {
   const opts = { method, headers: { "X-CSRFToken": csrf, Accept: "application/json" }, credentials: "same-origin" };
@@ -167,10 +168,19 @@ function setSpeed(rate) {
 
 function seekBoth(t) { for (const v of videos()) v.currentTime = t; }
 
+// Whether the person can see the clips now: on screen (not behind the task box or the summary), the tab
+// visible, the window focused. Only then do clips play and does playing count toward watch_first.
+function onScreen() {
+  return !$("clips").hidden && $("intro").hidden && $("summary").hidden && !paused
+    && document.visibilityState === "visible" && focused;
+}
+
 // Left clip is the clock: the right one follows within a frame; both restart together at the end.
 function tick() {
   const card = current();
-  if (card && card.left.readyState >= 2) {
+  if (card && card.left.readyState >= 2 && !onScreen()) {
+    card.lastT = card.left.currentTime; // time played out of sight is not watching
+  } else if (card && card.left.readyState >= 2) {
     const [a, b] = [card.left, card.right];
     const frame = 1 / (card.pair.fps || 30);
     const dur = Math.min(a.duration || 0, b.duration || a.duration || 0);
@@ -339,7 +349,8 @@ document.addEventListener("keydown", (e) => {
   // A focused control keeps its own keys: ←/→ move the scrubber, Space/Enter press a focused button.
   if (e.target instanceof HTMLInputElement && e.target.type === "range" && (e.key === "ArrowLeft" || e.key === "ArrowRight")) return;
   if (e.target instanceof HTMLButtonElement && (e.key === " " || e.key === "Enter")) return;
-  if (e.target instanceof HTMLVideoElement || e.target.closest?.("summary")) return; // a history clip / the toggle
+  if (e.target instanceof HTMLVideoElement) return; // a history clip keeps its keys
+  if (e.target.closest?.("summary") && (e.key === " " || e.key === "Enter")) return; // the history toggle
   if (paused) return;
   if (!$("intro").hidden) { // the task first: only Enter / Space (the focused button) go on
     if (e.key === "Enter" || e.key === " ") { e.preventDefault(); startLabeling(); }
@@ -369,6 +380,17 @@ $("intro-start").addEventListener("click", startLabeling);
 $("done").addEventListener("click", doneForNow);
 $("resume").addEventListener("click", resume);
 $("history").addEventListener("toggle", loadHistory);
+// After a click the toggle would keep the focus; the page's keys must go on working.
+$("history").querySelector("summary").addEventListener("click", (e) => { if (e.detail > 0) setTimeout(() => e.target.blur()); });
+window.addEventListener("blur", () => { focused = false; });
+window.addEventListener("focus", () => { focused = true; });
+// Leaving the page gives my pairs back at once, not after the lease (others need not wait for them).
+window.addEventListener("pagehide", () => {
+  const form = new FormData();
+  form.append("csrf_token", csrf);
+  navigator.sendBeacon("/api/pairs/release", form);
+});
+window.addEventListener("pageshow", (e) => { if (e.persisted) window.location.reload(); }); // back from the cache: pairs were given back
 $("undo").addEventListener("click", undo);
 $("scrub").addEventListener("input", (e) => {
   const v = current() && current().left;

@@ -26,13 +26,15 @@ def _draw(seed: str, annotator_id: int, n: int) -> float:
 
 
 def _runs_with_work(session: Session, now: datetime) -> list[Run]:
-    """Runs that have ready pairs someone could be given, or gold pairs, oldest first."""
+    """Running runs that have ready pairs someone could be given, or gold pairs, oldest first (a stopped
+    run serves nothing: its learner is not there to use the answers)."""
     has_work = exists().where(  # EXISTS stops at the first such pair of each run (few runs, many pairs)
         Pair.run_id == Run.id,
         Pair.render_status == "ready",
         or_(Pair.labels_count < Pair.labels_wanted, Pair.gold_answer.is_not(None)),
     )
-    return list(session.exec(select(Run).where(has_work).order_by(Run.created_at, Run.id)).scalars())
+    return list(session.exec(select(Run).where(Run.status == "running", has_work)
+                             .order_by(Run.created_at, Run.id)).scalars())  # fmt: skip
 
 
 def next_pair(

@@ -19,7 +19,7 @@ from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
 from app.store.gold import aware, gold_copy_answered, serve_of, unanswered_gold
-from app.store.models import CHOICES, Annotator, Label, Pair
+from app.store.models import CHOICES, Annotator, GoldServe, Label, Pair, Run
 
 CANDIDATES = 8
 #: What a late answer hears, on any pair: the reservation (or gold serve) ran out.
@@ -264,6 +264,16 @@ def release(session: Session, pair_id: str, annotator_id: int) -> bool:
     )
 
 
+def release_all(session: Session, annotator_id: int, now: datetime) -> int:
+    """Give back every reservation of mine and end my live gold serves (I left the page, or logged out);
+    returns how many were given back."""
+    n = session.exec(update(Pair).where(Pair.reserved_by == annotator_id)
+                     .values(reserved_by=None, reserved_until=None)).rowcount  # fmt: skip
+    n += session.exec(update(GoldServe).where(GoldServe.annotator_id == annotator_id, GoldServe.until >= now)
+                      .values(until=now - timedelta(seconds=1))).rowcount  # fmt: skip
+    return n
+
+
 def record_oracle_label(session: Session, pair_id: str, choice: str, spec: str, now: datetime) -> Label:
     """Store a scripted teacher's label (audit in "mixed" mode); does not count toward k."""
     if choice not in CHOICES:
@@ -307,9 +317,10 @@ def progress(session: Session, annotator_id: int, now: datetime) -> Progress:
         _not_labeled_by(annotator_id),
         Pair.id.not_in(has_copy),
     )
+    running = select(Run.id).where(Run.status == "running")  # as app.store.assign serves: running runs only
     open_for_me = (
         select(Pair.id)
-        .where(Pair.render_status == "ready", or_(ordinary, unanswered_gold(annotator_id)))
+        .where(Pair.render_status == "ready", Pair.run_id.in_(running), or_(ordinary, unanswered_gold(annotator_id)))
         .limit(QUEUE_LEFT_CAP + 1)  # the per-row checks stop here: a count of 50k pairs took 55 ms
     )
     left = session.exec(select(func.count()).select_from(open_for_me.subquery())).scalar_one()

@@ -77,10 +77,14 @@ def next_pair():
     pair, until = db.write(_next_held, _me(), s.clock(), s.lease_seconds, exclude, s.secret_key, s.undo_seconds)
     if pair is None:
         return "", 204
+    return jsonify({**pair_public(pair, s.clip_fps, until), **_task(pair)})
+
+
+def _task(pair: Pair) -> dict:
+    """The env, its instruction and whether answers wait for both clips: what the page needs besides clips."""
     run = db.session().get(Run, pair.run_id)
-    return jsonify({**pair_public(pair, s.clip_fps, until), "env": pair.env,
-                    "instruction": instruction_of(run, pair.env),
-                    "watch_first": run is None or run.watch_first is not False})  # fmt: skip
+    return {"env": pair.env, "instruction": instruction_of(run, pair.env),
+            "watch_first": run is None or run.watch_first is not False}  # fmt: skip
 
 
 @bp.get("/api/queue/why")
@@ -120,7 +124,15 @@ def undo(pair_id: str):
         pair, until = db.write(_undo_held, pair_id, _me(), s.clock(), s.undo_seconds, s.lease_seconds)
     except queries.QueueError as exc:
         abort(exc.status, exc.message)
-    return jsonify(pair_public(pair, s.clip_fps, until))
+    return jsonify({**pair_public(pair, s.clip_fps, until), **_task(pair)})  # the task line stays
+
+
+@bp.post("/api/pairs/release")
+def release_mine():
+    """Give back every pair held for me (the page leaving: ``pagehide``), so nobody waits for the lease."""
+    s = _settings()
+    n = db.write(queries.release_all, _me(), s.clock())
+    return jsonify({"released": n})
 
 
 @bp.get("/api/me/history")

@@ -17,12 +17,12 @@ import unicodedata
 from urllib.parse import unquote, urlsplit
 
 from flask import Blueprint, abort, current_app, g, redirect, render_template, request, session, url_for
-from sqlalchemy import update
 from sqlmodel import Session
 
 from app.config import Settings
 from app.store import db, login_limit
-from app.store.models import Annotator, Pair
+from app.store.models import Annotator
+from app.store.queries import release_all
 from app.store.users import check_login, end_sessions, set_password
 
 bp = Blueprint("auth", __name__)
@@ -170,11 +170,7 @@ def logout():
 
 def _logout(s: Session, annotator_id: int) -> None:
     end_sessions(s, annotator_id)
-    _release_all(s, annotator_id)
-
-
-def _release_all(s: Session, annotator_id: int) -> None:
-    s.exec(update(Pair).where(Pair.reserved_by == annotator_id).values(reserved_by=None, reserved_until=None))
+    release_all(s, annotator_id, current_app.config["PREFLAB"].clock())
 
 
 @bp.route("/account/password", methods=["GET", "POST"])

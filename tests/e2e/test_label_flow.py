@@ -338,3 +338,29 @@ def test_gold_pairs_come_first_and_an_empty_queue_says_why(server, tmp_path):
     con.close()
     assert counted == 2  # the ordinary pairs; gold answers count nowhere but in my gold accuracy
     print("screenshots in", tmp_path)
+
+
+def test_watch_first_counts_only_what_was_on_screen(server):
+    """Issue 29: clips playing behind the task box do not count; answers unlock only after both clips have
+    played through on screen, measured from Start."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        labels: list[str] = []
+        page.on("request", lambda r: labels.append(r.url) if r.url.endswith("/label") else None)
+        log_in(page, server)
+        page.wait_for_function("() => document.querySelectorAll('#preload video, #clips video').length >= 2")
+        page.wait_for_timeout(4000)  # longer than a clip (50 steps at 30 fps): the box stays open meanwhile
+        duration = page.evaluate("() => document.querySelector('#preload video, #clips video').duration")
+        page.keyboard.press("Enter")
+        started = page.evaluate("() => performance.now()")
+        page.keyboard.press("ArrowLeft")  # at once: refused on the page, nothing sent
+        page.wait_for_timeout(300)
+        assert labels == [] and "Watch both clips" in page.inner_text("#status")
+        assert "unwatched" in (page.get_attribute("#labeler", "class") or "")
+        page.wait_for_function(UNLOCKED, timeout=15_000)
+        unlocked = page.evaluate("() => performance.now()")
+        browser.close()
+    assert duration > 1.0 and (unlocked - started) / 1000 >= 0.9 * duration, (duration, unlocked - started)

@@ -183,3 +183,45 @@ def test_progress_counts_the_queue_up_to_a_cap(client_as, add_pairs, monkeypatch
     monkeypatch.setattr(queries, "QUEUE_LEFT_CAP", 5)
     assert c.get("/api/me/progress").get_json()["queue_left"] == 5 and "queue_left_more" not in \
         c.get("/api/me/progress").get_json()
+
+
+def test_a_stopped_run_serves_nothing_and_counts_nothing(client_as, add_pairs, app):
+    """Issue 29: a stopped run's pairs are not handed out (its learner is not there), nor counted as left."""
+    from sqlmodel import Session
+
+    from app.store.models import Run
+    from tests.app.conftest import engine_of
+
+    add_pairs(2, run_id="old")
+    (live,) = add_pairs(1, run_id="live")
+    with Session(engine_of(app)) as s:
+        s.get(Run, "old").status = "stopped"
+        s.commit()
+    c = client_as()
+    assert c.get("/api/me/progress").json["queue_left"] == 1
+    assert c.get("/api/pairs/next").json["pair_id"] == live
+    c.post(f"/api/pairs/{live}/label", json={"choice": "left"}, headers={"X-CSRFToken": c.csrf})
+    assert c.get("/api/pairs/next").status_code == 204 and c.get("/api/me/progress").json["queue_left"] == 0
+
+
+def test_leaving_the_page_gives_my_pairs_back_at_once(client_as, add_pairs, rows):
+    """Issue 29: the page's pagehide beacon (a form post with the CSRF token) releases what I held."""
+    ids = add_pairs(2)
+    ann, other = client_as(name="leaver"), client_as(name="stayer")
+    held = {ann.get("/api/pairs/next").json["pair_id"], ann.get(f"/api/pairs/next?exclude={ids[0]}").json["pair_id"]}
+    assert held == set(ids) and other.get("/api/pairs/next").status_code == 204
+    assert ann.post("/api/pairs/release", data={"csrf_token": "wrong"}).status_code == 400
+    r = ann.post("/api/pairs/release", data={"csrf_token": ann.csrf})
+    assert r.status_code == 200 and r.json == {"released": 2}
+    assert rows(Pair, Pair.reserved_by.is_not(None)) == 0
+    assert other.get("/api/pairs/next").json["pair_id"] in ids
+
+
+def test_undo_hands_the_pair_back_with_its_task(client_as, add_pairs):
+    (pid,) = add_pairs(1)
+    c = client_as()
+    first = c.get("/api/pairs/next").json
+    c.post(f"/api/pairs/{pid}/label", json={"choice": "left"}, headers={"X-CSRFToken": c.csrf})
+    again = c.post(f"/api/pairs/{pid}/undo", headers={"X-CSRFToken": c.csrf}).json
+    assert (again["env"], again["instruction"], again["watch_first"]) == (first["env"], first["instruction"], True)
+    assert again["left_url"] == first["left_url"]  # the same names, the same sides
