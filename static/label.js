@@ -88,8 +88,34 @@ async function showEmpty() {
   const ok = status === 200 && data;
   $("empty-why").textContent = ok ? data.message : "No pairs are waiting for you right now.";
   root.dataset.emptyReason = ok ? data.reason : "";
+  showChecks(ok && data.checks ? data.checks : []);
   const wait = ok ? Math.min(30, Math.max(2, Number(data.retry_after_s) || 4)) : 4;
   emptyTimer = setTimeout(() => fillDeck(), wait * 1000);
+}
+
+// Failed check pairs: each one's clips with my answer and the expected one (the checks are final then).
+function showChecks(checks) {
+  $("checks").hidden = !checks.length;
+  $("checks-list").replaceChildren(...checks.map((c, i) => {
+    const li = document.createElement("li");
+    const head = document.createElement("p");
+    const right = c.you === c.expected;
+    head.textContent = `Check ${i + 1}: you chose ${NAMES[c.you]}, expected ${NAMES[c.expected]}${right ? " ✓" : " ✗"}`;
+    const clips = document.createElement("div");
+    clips.className = "history-clips";
+    for (const [url, webm, name] of [[c.left_url, c.left_webm_url, "Left"], [c.right_url, c.right_webm_url, "Right"]]) {
+      const fig = document.createElement("figure");
+      const v = makeVideo(url, webm, `${name} clip of check ${i + 1}`);
+      v.controls = true;
+      v.preload = "metadata";
+      const cap = document.createElement("figcaption");
+      cap.textContent = name;
+      fig.append(v, cap);
+      clips.append(fig);
+    }
+    li.append(head, clips);
+    return li;
+  }));
 }
 
 // The task in full before the first pair of a session (and whenever it changes), then one line above the clips.

@@ -196,6 +196,14 @@ function showAgreement(a) {
       cell(r.gold_answered ? `${pct(r.gold_accuracy)} (${r.gold_right}/${r.gold_answered})` : "—"),
       cell(r.excluded ? "excluded" : (r.qualification || "—")));
     const td = document.createElement("td");
+    if (r.qualification === "failed" && selected) {
+      td.append(button("Let in", async () => {
+        const res = await api("POST", `/api/runs/${encodeURIComponent(selected)}/let-in/${encodeURIComponent(r.annotator)}`);
+        $("run-status").textContent = res.status === 200
+          ? `${r.annotator} may label this run; their later answers count.` : (res.data && res.data.error) || "Could not let them in.";
+        refresh();
+      }));
+    }
     if (r.excluded !== undefined) {
       const action = r.excluded ? "include" : "exclude";
       td.append(button(r.excluded ? "Let in again" : "Exclude", async () => {

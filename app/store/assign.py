@@ -59,11 +59,12 @@ def next_pair(
     settled = now - timedelta(seconds=undo_s) if undo_s > 0 else None
     for run in _runs_with_work(session, now):
         q = gold.qualification(session, annotator_id, run, settled)
-        provisional = q.status == "provisional"  # no gold left for me in this run, as of now
+        # off: too few gold pairs to qualify anyone; provisional: none left for me, as of now
+        provisional = q.status in ("off", "provisional")
         if provisional and gold.scan_due(run, now) and (had := gold.gold_count(session, run.id)) < q.first:
             if gold.ensure_gold(session, run, q.first, now, annotator_id) > had:  # new pairs made gold
                 q = gold.qualification(session, annotator_id, run, settled)
-                provisional = q.status == "provisional"
+                provisional = q.status in ("off", "provisional")
         if q.status == "qualifying":
             pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed)
             if pair is not None:

@@ -28,10 +28,15 @@ from sqlalchemy import and_, exists, func, or_, select
 from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
-from app.store.models import Annotator, GoldServe, Label, Pair, Run
+from app.store.models import Annotator, GoldServe, Label, LetIn, Pair, Run
 from app.store.payload import decode_payload
+from learner.names import METAWORLD_ENVS
 
 GOLD_ANSWERS = ("left", "right")
+#: Automatic gold needs the better clip to earn at least this share of the most a step can earn (1 in
+#: DeepMind Control, 10 in Meta-World): two clips of a fallen walker differ in reward, not in anything a
+#: person can judge.
+MIN_BEST_SHARE = 0.1
 #: Automatic gold: a run's ready pairs are looked through at most this often, the newest this many.
 SCAN_EVERY_S = 10.0
 SCAN_LIMIT = 2000
@@ -46,7 +51,7 @@ def aware(t: datetime) -> datetime:
 class Qualification:
     """Where an annotator stands on one run: ``qualifying``, ``passed`` or ``failed``."""
 
-    status: str  # qualifying | passed | failed | provisional
+    status: str  # off | qualifying | pending | passed | failed | provisional
     answered: int
     right: int
     needed: int  # right answers needed among ``first``
@@ -69,6 +74,17 @@ def relative_margin(returns: tuple[float, float]) -> float:
     left, right = returns
     scale = abs(left) + abs(right)
     return 0.0 if scale == 0 else (left - right) / scale
+
+
+def judgeable(returns: tuple[float, float], env: str, steps: int, margin: float) -> str | None:
+    """The answer a person could be held to ("left" / "right"): a clear relative gap (``margin``) and a
+    better clip that is not degenerate (``MIN_BEST_SHARE``); None otherwise."""
+    m = relative_margin(returns)
+    best_per_step = max(returns) / max(1, steps)
+    floor = MIN_BEST_SHARE * (10.0 if env in METAWORLD_ENVS else 1.0)
+    if abs(m) < margin or best_per_step < floor:
+        return None
+    return "left" if m > 0 else "right"
 
 
 def gold_id_of(pair: Pair) -> str:
@@ -116,8 +132,8 @@ def scan_due(run: Run, now: datetime) -> bool:
 
 
 def ensure_gold(session: Session, run: Run, want: int, now: datetime, unseen_by: int | None = None) -> int:
-    """Promote the run's clearest ready pairs (true-return margin ≥ ``run.gold_margin``) to gold until it
-    has ``want`` (with ``unseen_by``, only pairs that annotator has not answered, so the new gold is new to
+    """Promote the run's clearest ready pairs a person could judge (``judgeable``) to gold until it has
+    ``want`` (with ``unseen_by``, only pairs that annotator has not answered, so the new gold is new to
     them); returns how many gold pairs it has then."""
     have = gold_count(session, run.id)
     if have >= want:
@@ -132,18 +148,18 @@ def ensure_gold(session: Session, run: Run, want: int, now: datetime, unseen_by:
     if unseen_by is not None:
         where.append(~_answered_by(unseen_by, Pair.id))
     candidates = session.exec(  # ids and metadata only (payloads are large), the newest pairs only
-        select(Pair.id, Pair.meta).where(*where).order_by(Pair.created_at.desc()).limit(SCAN_LIMIT)
+        select(Pair.id, Pair.meta, Pair.segment_length).where(*where).order_by(Pair.created_at.desc()).limit(SCAN_LIMIT)
     ).all()
     scored = []
-    for pair_id, meta in candidates:
+    for pair_id, meta, steps in candidates:
         meta = meta or {}
         if "return_left" not in meta or "return_right" not in meta:
             pair = session.get(Pair, pair_id)  # imported pairs: the payload has the true rewards
             returns = true_returns(pair) if pair is not None else None
         else:
             returns = float(meta["return_left"]), float(meta["return_right"])
-        if returns is not None and abs(m := relative_margin(returns)) >= run.gold_margin:
-            scored.append((-abs(m), pair_id, "left" if m > 0 else "right"))
+        if returns is not None and (answer := judgeable(returns, run.env, steps, run.gold_margin)) is not None:
+            scored.append((-abs(relative_margin(returns)), pair_id, answer))
     for _, pair_id, answer in sorted(scored)[: want - have]:
         make_gold(session, session.get(Pair, pair_id), answer, now, "margin")
         have += 1
@@ -176,6 +192,8 @@ def qualification(session: Session, annotator_id: int, run: Run, settled_before:
     """My standing on ``run``, judged on gold answers given before ``settled_before`` only (the end of the
     undo window: answers that can still change count for nothing; None: every answer).
 
+    ``off``: the run has fewer than ``gold_first`` gold pairs (automatic ones a person could judge, or
+    marked by a researcher): nobody is held to a handful of doubtful checks; my labels count.
     ``qualifying``: fewer than ``gold_first`` gold answers, more gold to give me, the pass mark in reach.
     ``pending``: all the gold I can be given now is answered, some of it still inside its undo window.
     ``passed`` / ``failed``: after ``gold_first`` settled gold answers (failed as soon as the mark is out of
@@ -187,6 +205,10 @@ def qualification(session: Session, annotator_id: int, run: Run, settled_before:
     first, needed = max(0, run.gold_first), min(max(0, run.gold_pass), max(0, run.gold_first))
     if first == 0:
         return Qualification("passed", 0, 0, 0, 0)
+    if gold_count(session, run.id) < first:
+        return Qualification("off", 0, 0, needed, first)
+    if session.exec(select(LetIn.id).where(LetIn.run_id == run.id, LetIn.annotator_id == annotator_id)).first():
+        return Qualification("passed", 0, 0, needed, first)  # let in by a researcher
     given = _gold_answers(session, annotator_id, run.id)[:first]
     settled = [(c, g) for c, g, at in given if settled_before is None or aware(at) < settled_before]
     answered, right = len(settled), sum(choice == g for choice, g in settled)
@@ -204,6 +226,28 @@ def qualification(session: Session, annotator_id: int, run: Run, settled_before:
     if answered and right * first < needed * answered:
         return Qualification("failed", answered, right, needed, first)
     return Qualification("provisional", answered, right, needed, first)
+
+
+def check_answers(session: Session, annotator_id: int, run: Run) -> list[tuple[Pair, Label]]:
+    """My first ``gold_first`` gold answers on ``run`` with their pairs, oldest first: what a person who
+    failed is shown (their answer and the expected one)."""
+    rows = session.exec(
+        select(Pair, Label).join(Label, Label.pair_id == Pair.id)
+        .where(Label.annotator_id == annotator_id, Pair.run_id == run.id, Pair.gold_answer.is_not(None))
+        .order_by(Label.id).limit(max(0, run.gold_first))
+    ).all()  # fmt: skip
+    return [(pair, label) for pair, label in rows]
+
+
+def let_in(session: Session, run_id: str, name: str, now: datetime) -> dict:
+    """Let the annotator ``name`` label ``run_id`` whatever their check answers; LookupError if unknown."""
+    user = session.exec(select(Annotator).where(Annotator.name == name)).scalar_one_or_none()
+    if user is None or session.get(Run, run_id) is None:
+        raise LookupError(f"no annotator {name!r} or no run {run_id!r}")
+    if session.exec(select(LetIn.id).where(LetIn.run_id == run_id, LetIn.annotator_id == user.id)).first() is None:
+        session.add(LetIn(run_id=run_id, annotator_id=user.id, at=now))
+        session.flush()
+    return {"name": name, "run_id": run_id, "qualification": "passed"}
 
 
 def gold_accuracy(session: Session, annotator_id: int, run_id: str | None = None,

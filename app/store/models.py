@@ -131,6 +131,18 @@ class Pair(SQLModel, table=True):
     gold_of: str | None = Field(default=None, index=True)  # the pair it copies
 
 
+class LetIn(SQLModel, table=True):
+    """A researcher let an annotator label a run whatever their check answers (after failing them)."""
+
+    __tablename__ = "let_in"
+    __table_args__ = (UniqueConstraint("run_id", "annotator_id", name="uq_let_in_run_annotator"),)
+
+    id: int | None = Field(default=None, primary_key=True)
+    run_id: str = Field(foreign_key="runs.id")
+    annotator_id: int = Field(foreign_key="annotators.id")
+    at: datetime = Field(default_factory=utcnow)
+
+
 class GoldServe(SQLModel, table=True):
     """A gold pair handed to one annotator: gold pairs go to everyone, so they have no single holder."""
 

@@ -28,6 +28,7 @@ class EmptyQueue:
     reason: str
     message: str
     retry_after_s: int
+    failed_run: Run | None = None  # not_qualified: the run whose checks I failed (the page shows them)
 
 
 def why_empty(session: Session, annotator_id: int, now: datetime, undo_s: float = 0) -> EmptyQueue:
@@ -47,9 +48,11 @@ def why_empty(session: Session, annotator_id: int, now: datetime, undo_s: float 
     failed = [q for q in standing.values() if q.status == "failed"]
     if len(failed) == len(runs):
         q = failed[0]
-        return EmptyQueue("not_qualified", f"You answered {q.right} of {q.answered} check pairs as expected "
-                          f"({q.needed} of {q.first} needed), so this run does not use your answers. "
-                          "Please ask the researcher.", 60)  # fmt: skip
+        run = next(r for r in runs if standing[r.id] is q)
+        return EmptyQueue("not_qualified", f"Your first pairs were check pairs with a known answer: you answered "
+                          f"{q.right} of {q.answered} as expected ({q.needed} of {q.first} needed), so this run "
+                          "does not use your answers for now. Below is what each check expected; the researcher "
+                          "can let you in.", 60, run)  # fmt: skip
     if all(q.status in ("failed", "pending") for q in standing.values()):
         return EmptyQueue("checking", "Your first answers are being checked; they count once they can no longer be "
                           "changed. Next pairs in a few seconds.", max(1, min(30, int(undo_s) + 1)))  # fmt: skip

@@ -124,9 +124,12 @@ def set_labeling(s: Session, run_id: str, now: datetime, instruction: object = _
         raise QueueError(404, "unknown run")
     for key, value in gold.items():
         setattr(run, key, GOLD_SETTINGS[key][0](value))
+    if run.gold_first == 0:
+        run.gold_pass = 0  # no qualification: whatever pass mark came with it means nothing
     if run.gold_pass > run.gold_first:
         if "gold_pass" in gold:
-            raise QueueError(400, "gold_pass cannot exceed gold_first")
+            raise QueueError(400, f"gold_pass ({run.gold_pass}) cannot exceed gold_first ({run.gold_first}): lower "
+                             f"\"pass with\" to at most {run.gold_first}, or raise \"qualify on the first\"")  # fmt: skip
         run.gold_pass = run.gold_first  # fewer check pairs, and the pass mark was not given: all of them
     if instruction is not _UNSET:
         run.instruction = (instruction or "").strip() or None  # type: ignore[union-attr]

@@ -32,6 +32,11 @@ def _swapped(pair_id: str) -> bool:
     return queries.shown_swapped(_settings().secret_key, _me(), pair_id)
 
 
+def _shown(pair_id: str, choice: str) -> str:
+    """A choice in the learner's order as the side it was shown on to me."""
+    return queries.SWAP_CHOICE[choice] if _swapped(pair_id) else choice
+
+
 def pair_public(pair: Pair, fps: int, reserved_until=None) -> dict:
     """What an annotator may see of a pair: clips (in the order shown to them, under names of their own),
     timing and until when it is theirs; never rewards, metadata or whether the sides were swapped."""
@@ -92,7 +97,12 @@ def why_empty():
     """Why the queue is empty for me and when to ask again (``reason``, ``message``, ``retry_after_s``)."""
     s = _settings()
     why = queue_status.why_empty(db.session(), _me(), s.clock(), s.undo_seconds)
-    resp = jsonify({"reason": why.reason, "message": why.message, "retry_after_s": why.retry_after_s})
+    body = {"reason": why.reason, "message": why.message, "retry_after_s": why.retry_after_s}
+    if why.failed_run is not None:  # the checks are over and final: what each expected, as shown to me
+        body["checks"] = [{**pair_public(pair, s.clip_fps), "you": _shown(pair.id, label.choice),
+                           "expected": _shown(pair.id, pair.gold_answer)}
+                          for pair, label in gold.check_answers(db.session(), _me(), why.failed_run)]  # fmt: skip
+    resp = jsonify(body)
     resp.headers["Retry-After"] = str(why.retry_after_s)
     return resp
 

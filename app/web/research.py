@@ -165,6 +165,15 @@ def exclude_annotator(name: str, action: str):
     return jsonify(result)
 
 
+@bp.post("/api/runs/<run_id>/let-in/<name>")
+def let_in(run_id: str, name: str):
+    """Let an annotator who failed a run's checks label it (their later answers count)."""
+    try:
+        return jsonify(db.write(gold.let_in, run_id, name, _settings().clock()))
+    except LookupError as exc:
+        abort(404, str(exc))
+
+
 @bp.post("/api/runs/<run_id>/gold")
 def mark_gold(run_id: str):
     """Mark a pair of the run as gold: ``{"pair_id", "answer": "left"|"right"}`` in the learner's order."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from datetime import datetime, timezone
+
 from sqlalchemy import select, update
 from sqlmodel import Session
 
@@ -85,21 +87,60 @@ def test_new_annotators_see_gold_first_and_count_only_once_they_pass(app, client
     assert table["bad"]["labels"] == 0 and table["bad"]["peer_agreement"] is None  # a full row, nulls where none
 
 
-def test_a_run_without_clear_pairs_lets_people_label_provisionally(app, client_as, add_pairs, clock):
+def test_a_run_with_too_few_judgeable_pairs_holds_nobody_to_checks(app, client_as, add_pairs, clock):
+    """Issue 29: qualification stays off until the run has gold_first gold pairs a person could judge."""
     ids = add_pairs(2, gold_first=5)
     _returns(app, ids, TOSS_UPS)
     ann = client_as()
     pair = _next(ann)
     assert pair["pair_id"] in ids and not _gold(app)  # no pair is clear enough to be gold: no deadlock
     table = {r["annotator"]: r for r in client_as("researcher").get("/api/agreement?run=run1").json["annotators"]}
-    assert table[ann.account.name]["qualification"] == "provisional"
+    assert table[ann.account.name]["qualification"] == "off"  # fewer gold pairs than gold_first: no gate
     _answer(app, ann, pair["pair_id"], "left")
     clear = add_pairs(1)
     _returns(app, clear, CLEAR[:1])
     assert _next(ann)["pair_id"] in ids and not _gold(app)  # looked 0 s ago: no rescan on every claim
     clock.advance(11)
     second = client_as()
-    assert _next(second)["pair_id"] in _gold(app)  # 11 s later the new clear pair became gold
+    got = _next(second)["pair_id"]
+    assert len(_gold(app)) == 1 and got not in _gold(app)  # 11 s later the clear pair is gold; 1 < 5: no gate
+    table = {r["annotator"]: r for r in client_as("researcher").get("/api/agreement?run=run1").json["annotators"]}
+    assert table[second.account.name]["qualification"] == "off"
+
+
+def test_automatic_gold_skips_pairs_nobody_could_judge(app, add_pairs):
+    """Issue 29: a clear reward gap between two degenerate clips (a walker fallen in both) is no check pair."""
+    from app.store.gold import ensure_gold
+
+    ids = add_pairs(3, gold_first=2)  # 8 steps a segment: the better clip must earn ≥ 0.8 (0.1 a step)
+    _returns(app, ids, [(0.5, 0.05), (0.02, 0.6), (6.0, 1.0)])  # margins 0.82 / 0.94 / 0.71, all "clear"
+    with Session(engine_of(app)) as s:
+        assert ensure_gold(s, s.get(Run, "run1"), 3, datetime(2026, 12, 12, 10, tzinfo=timezone.utc)) == 1
+        s.commit()
+    assert {orig for orig, _ in _gold(app).values()} == {ids[2]}
+
+
+def test_a_failed_annotator_sees_each_check_and_can_be_let_in(app, client_as, add_pairs, clock, send):
+    ids = add_pairs(7, gold_first=5)
+    _returns(app, ids, CLEAR + [(10.0, 1.0)])
+    ann, researcher = client_as(name="miss"), client_as("researcher")
+    for _ in range(2):  # two wrong of five: 4 needed, out of reach once settled
+        p = _next(ann)
+        _answer(app, ann, p["pair_id"], {"left": "right", "right": "left"}[_gold(app)[p["pair_id"]][1]])
+    clock.advance(21)
+    why = ann.get("/api/queue/why").json
+    assert why["reason"] == "not_qualified" and len(why["checks"]) == 2
+    for check in why["checks"]:
+        assert check["you"] != check["expected"] and check["expected"] in ("left", "right")
+        assert check["left_url"].startswith(f"/media/pair/{check['pair_id']}/")
+    me = account_id(app, "miss")
+    for check in why["checks"]:  # "expected" is the gold answer as it was shown to me
+        assert shown_choice(SECRET, me, check["pair_id"], _gold(app)[check["pair_id"]][1]) == check["expected"]
+    assert send(ann, "/api/runs/run1/let-in/miss").status_code == 403  # researchers only
+    assert send(researcher, "/api/runs/run1/let-in/nobody").status_code == 404
+    assert send(researcher, "/api/runs/run1/let-in/miss").json["qualification"] == "passed"
+    got = _next(ann)
+    assert got is not None and got["pair_id"] not in _gold(app)
 
 
 def test_gold_keeps_coming_at_the_run_rate(app, client_as, add_pairs, send, clock):
@@ -176,3 +217,13 @@ def test_30_an_excluded_annotator_is_flagged_reopened_and_stopped(app, client_as
         s.exec(update(Run).values(status="running"))
         s.commit()
     assert send(ann, "/api/annotators/other/exclude").status_code == 403
+
+
+def test_turning_qualification_off_takes_the_pass_mark_with_it(client_as, add_pairs, send):
+    """Issue 29: "qualify on the first 0" with the form's pass mark still 4 is accepted (it was refused)."""
+    add_pairs(1, gold_first=5)
+    researcher = client_as("researcher")
+    r = send(researcher, "/api/runs/run1/labeling", {"gold_first": 0, "gold_pass": 4}, method="put")
+    assert r.status_code == 200 and (r.json["gold_first"], r.json["gold_pass"]) == (0, 0)
+    bad = send(researcher, "/api/runs/run1/labeling", {"gold_first": 3, "gold_pass": 4}, method="put")
+    assert bad.status_code == 400 and "at most 3" in bad.json["error"]
