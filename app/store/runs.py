@@ -128,8 +128,8 @@ def set_labeling(s: Session, run_id: str, now: datetime, instruction: object = _
         run.gold_pass = 0  # no qualification: whatever pass mark came with it means nothing
     if run.gold_pass > run.gold_first:
         if "gold_pass" in gold:
-            raise QueueError(400, f"gold_pass ({run.gold_pass}) cannot exceed gold_first ({run.gold_first}): lower "
-                             f"\"pass with\" to at most {run.gold_first}, or raise \"qualify on the first\"")  # fmt: skip
+            raise QueueError(400, f"gold_pass ({run.gold_pass}) cannot exceed gold_first ({run.gold_first}): "
+                             f"lower \"pass with\" to at most {run.gold_first}, or raise \"qualify on the first\"")
         run.gold_pass = run.gold_first  # fewer check pairs, and the pass mark was not given: all of them
     if instruction is not _UNSET:
         run.instruction = (instruction or "").strip() or None  # type: ignore[union-attr]
