@@ -61,11 +61,12 @@ function runRow(run) {
     status.append(details);
   }
   const actions = document.createElement("td");
-  actions.append(
-    button("Start", () => act("POST", `/api/runs/${run.run_id}/start`)),
-    button("Stop", () => act("POST", `/api/runs/${run.run_id}/stop`)),
-    button("Plot", () => selectRun(run.run_id)),
-  );
+  const start = button("Start", () => act("POST", `/api/runs/${run.run_id}/start`));
+  const stop = button("Stop", () => confirm(`Stop run ${run.run_id}? Its learner checkpoints and exits; Start resumes it.`)
+    && act("POST", `/api/runs/${run.run_id}/stop`));
+  start.disabled = !["created", "stopped", "failed"].includes(run.status); // what the server allows (runs.TRANSITIONS)
+  stop.disabled = !["created", "running"].includes(run.status);
+  actions.append(start, stop, button("Plot", () => selectRun(run.run_id)));
   tr.append(cell(run.run_id), cell(run.env), cell(run.method), tdTeacher, status,
     cell(`${run.labels_used} / ${run.budget}` + (run.labels_withdrawn ? ` (${run.labels_withdrawn} withdrawn)` : "")),
     cell(run.env_steps.toLocaleString()), actions);
@@ -234,7 +235,13 @@ $("instruction-form").addEventListener("submit", async (e) => {
 $("new-run").addEventListener("submit", async (e) => {
   e.preventDefault();
   const f = new FormData(e.target);
-  await act("POST", "/api/runs", { env: f.get("env"), method: f.get("method"), teacher: f.get("teacher"), budget: Number(f.get("budget")) });
+  const { status, data } = await api("POST", "/api/runs", { env: f.get("env"), method: f.get("method"), teacher: f.get("teacher"), budget: Number(f.get("budget")) });
+  if (status === 201 && e.submitter && e.submitter.value === "start") {
+    await act("POST", `/api/runs/${data.run_id}/start`); // "Create and start": the run needs nothing more
+  } else {
+    $("run-status").textContent = status === 201 ? `Run ${data.run_id} created; press Start when ready.` : data.error;
+    loadRuns();
+  }
 });
 
 $("import").addEventListener("submit", async (e) => {

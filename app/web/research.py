@@ -50,7 +50,7 @@ def _refused(exc: QueueError):
 @bp.get("/research")
 def dashboard():
     """The dashboard page; its script polls the JSON routes below."""
-    return render_template("research/dashboard.html", user=auth.current_user())
+    return render_template("research/dashboard.html", user=auth.current_user(), envs=ENV_NAMES, methods=LOOP_METHODS)
 
 
 @bp.get("/api/runs")

@@ -263,9 +263,14 @@ def test_keys_wait_for_watching_and_focused_controls_keep_their_keys(server, tmp
         page.wait_for_selector("#summary", state="hidden")
         page.set_viewport_size({"width": 375, "height": 740})
         page.wait_for_timeout(300)
-        page.screenshot(path=str(tmp_path / "stacked_375.png"), full_page=True)
-        tops = page.eval_on_selector_all("#clips figure", "fs => fs.map(f => f.getBoundingClientRect().top)")
-        assert tops[1] > tops[0]  # stacked below ~700 px
+        page.screenshot(path=str(tmp_path / "phone_375.png"))
+        # A phone compares: both clips side by side and every answer button on screen, without scrolling.
+        boxes = page.eval_on_selector_all("#clips video, #answers button", "es => es.map(e => e.getBoundingClientRect())"
+                                          ".map(r => [r.left, r.top, r.right, r.bottom, r.width])")  # fmt: skip
+        clips, buttons = boxes[:2], boxes[2:]
+        assert abs(clips[0][1] - clips[1][1]) < 1 and clips[0][2] <= clips[1][0]  # same row, left then right
+        assert all(b[3] <= 740 and b[2] <= 375 for b in clips + buttons), boxes
+        assert min(c[4] for c in clips) >= 150  # each clip still ≥ 150 px wide
         labels = page.eval_on_selector_all("#clips video", "vs => vs.map(v => v.getAttribute('aria-label'))")
         assert labels == ["Left clip", "Right clip"]
         browser.close()
@@ -364,3 +369,37 @@ def test_watch_first_counts_only_what_was_on_screen(server):
         unlocked = page.evaluate("() => performance.now()")
         browser.close()
     assert duration > 1.0 and (unlocked - started) / 1000 >= 0.9 * duration, (duration, unlocked - started)
+
+
+def test_the_dashboard_fits_a_phone(server, tmp_path):
+    """Issue 29: at 375×740 the page does not scroll sideways; wide tables scroll inside their own box."""
+    from playwright.sync_api import sync_playwright
+
+    from app.store.users import create_user
+
+    engine = db.make_engine(f"sqlite:///{server['db']}")
+    password = db.transact(engine, create_user, "res", "researcher")
+    engine.dispose()
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 375, "height": 740})
+        page.goto(server["url"] + "/login")
+        page.fill("input[name=username]", "res")
+        page.fill("input[name=password]", password)
+        page.click("button[type=submit]")
+        page.wait_for_function("() => document.querySelectorAll('#runs tbody tr').length >= 1")
+        page.screenshot(path=str(tmp_path / "dashboard_375.png"))
+        widths = page.evaluate("""() => ({page: document.documentElement.scrollWidth,
+            wrap: document.querySelector('#runs').parentElement.clientWidth,
+            table: document.querySelector('#runs').scrollWidth})""")
+        # "Create and start": one click makes a running run (env and method are picked from lists)
+        page.select_option("#new-run select[name=env]", "cartpole_swingup")
+        page.select_option("#new-run select[name=method]", "pebble")
+        page.click("#new-run button[value=start]")
+        page.wait_for_function("""() => [...document.querySelectorAll('#runs tbody tr')].some(
+            tr => tr.textContent.includes('cartpole_swingup') && tr.textContent.includes('running'))""")
+        row = page.locator("#runs tbody tr", has_text="cartpole_swingup")
+        assert row.locator("button", has_text="Start").is_disabled() and row.locator("button", has_text="Stop").is_enabled()
+        browser.close()
+    assert widths["page"] <= 375 and widths["wrap"] <= 375, widths
+    print("screenshots in", tmp_path, widths)
