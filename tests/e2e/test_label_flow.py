@@ -265,8 +265,8 @@ def test_keys_wait_for_watching_and_focused_controls_keep_their_keys(server, tmp
         page.wait_for_timeout(300)
         page.screenshot(path=str(tmp_path / "phone_375.png"))
         # A phone compares: both clips side by side and every answer button on screen, without scrolling.
-        boxes = page.eval_on_selector_all("#clips video, #answers button", "es => es.map(e => e.getBoundingClientRect())"
-                                          ".map(r => [r.left, r.top, r.right, r.bottom, r.width])")  # fmt: skip
+        rects = "es => es.map(e => e.getBoundingClientRect()).map(r => [r.left, r.top, r.right, r.bottom, r.width])"
+        boxes = page.eval_on_selector_all("#clips video, #answers button", rects)
         clips, buttons = boxes[:2], boxes[2:]
         assert abs(clips[0][1] - clips[1][1]) < 1 and clips[0][2] <= clips[1][0]  # same row, left then right
         assert all(b[3] <= 740 and b[2] <= 375 for b in clips + buttons), boxes
@@ -399,7 +399,8 @@ def test_the_dashboard_fits_a_phone(server, tmp_path):
         page.wait_for_function("""() => [...document.querySelectorAll('#runs tbody tr')].some(
             tr => tr.textContent.includes('cartpole_swingup') && tr.textContent.includes('running'))""")
         row = page.locator("#runs tbody tr", has_text="cartpole_swingup")
-        assert row.locator("button", has_text="Start").is_disabled() and row.locator("button", has_text="Stop").is_enabled()
+        assert row.locator("button", has_text="Start").is_disabled()
+        assert row.locator("button", has_text="Stop").is_enabled()
         browser.close()
     assert widths["page"] <= 375 and widths["wrap"] <= 375, widths
     print("screenshots in", tmp_path, widths)
