@@ -79,12 +79,29 @@ def pseudo_targets(p: Tensor, tau: float) -> tuple[Tensor, Tensor]:
     return (p > 0.5).float(), (torch.maximum(p, 1 - p) >= tau).float()
 
 
-def peer_loss(logits: Tensor, y: Tensor, peer_idx: Tensor) -> Tensor:
+#: ε of the bounded peer cross-entropy, −log(P + ε): Liu & Guo's peer-loss code (``CrossEntropyLossStable``).
+PEER_EPS = 1e-5
+
+
+def stable_bt_loss(logits: Tensor, y: Tensor, eps: float = PEER_EPS) -> Tensor:
+    """Per-pair ``−(y·log(P + ε) + (1 − y)·log(1 − P + ε))``, ``P = σ(logits)``: in ``[−log(1 + ε), −log ε]``.
+
+    Equals :func:`bt_loss` (``reduction="none"``) to within ε/min(P, 1 − P); unlike it, bounded as P → 0 or 1.
+    """
+    y = torch.as_tensor(y, dtype=logits.dtype, device=logits.device).expand_as(logits)
+    # σ(-l) rather than 1 - σ(l): the same value without cancellation when P is near 1.
+    return -(y * torch.log(torch.sigmoid(logits) + eps) + (1 - y) * torch.log(torch.sigmoid(-logits) + eps))
+
+
+def peer_loss(logits: Tensor, y: Tensor, peer_idx: Tensor, bounded: bool = False) -> Tensor:
     """Peer term E[ℓ(P(σ_n1), ỹ_n2)]: each pair's logit against the label of pair ``peer_idx``.
 
-    ``logits``, ``y``, ``peer_idx`` are ``(E, M)``; per-member means are summed, as in ``fit``.
+    ``logits``, ``y``, ``peer_idx`` are ``(E, M)``; per-member means are summed, as in ``fit``. ``bounded``:
+    ℓ is :func:`stable_bt_loss` (each pair's term at most −log ε) instead of the exact, unbounded CE.
     """
-    return bt_loss(logits, torch.gather(y, 1, peer_idx), reduction="none").mean(1).sum()
+    peer_y = torch.gather(y, 1, peer_idx)  # (E, M)
+    per_pair = stable_bt_loss(logits, peer_y) if bounded else bt_loss(logits, peer_y, reduction="none")
+    return per_pair.mean(1).sum()
 
 
 def peer_extra_loss(
@@ -95,13 +112,27 @@ def peer_extra_loss(
     peer_idx: Tensor,
     lam: float,
     alpha: float,
+    bounded: bool = False,
 ) -> Tensor:
     """What Eq. peerloss adds to fit's labeled loss: ``λ·E_DU ℓ(P, y^k) − α·E ℓ(P(σ_n1), ỹ_n2)``.
 
-    n1 runs over the mixed minibatch D_L ∪ D_U^k, ``(E, B+U)``; ``peer_idx`` ``(E, B+U)`` picks n2.
+    n1 runs over the mixed minibatch D_L ∪ D_U^k, ``(E, B+U)``; ``peer_idx`` ``(E, B+U)`` picks n2. Each term
+    is a per-member mean (labeled over B in ``fit``, pseudo-labeled over U, peer over B+U), so against one
+    labeled pair the peer weight is α·B/(B+U), not α as in the equation's single mean over D̃.
     """
     logits, y = torch.cat([lab_logits, u_logits], 1), torch.cat([lab_y, u_y], 1)  # (E, B+U)
     extra = logits.new_zeros(())
     if u_logits.shape[1]:
         extra = lam * bt_loss(u_logits, u_y, reduction="none").mean(1).sum()
-    return extra - alpha * peer_loss(logits, y, peer_idx) if alpha else extra
+    return extra - alpha * peer_loss(logits, y, peer_idx, bounded) if alpha else extra
+
+
+def peer_alpha(step: int, total: int, alpha: float, warmup: float, ramp: float) -> float:
+    """α at update ``step`` (0-based) of ``total``: 0 for the first ``warmup·total``, then linear up to ``alpha``
+    over the next ``ramp·total``, then ``alpha`` (Liu & Guo's schedule; warmup = ramp = 0 is Eq. peerloss's)."""
+    start, length = warmup * total, ramp * total
+    if step < start:
+        return 0.0
+    if step < start + length:
+        return alpha * (step - start) / length
+    return alpha

@@ -102,6 +102,16 @@ def schedule_updates(n_labels: int, cfg: RewardConfig) -> int | None:
     return max(cfg.reward_updates, by_epochs)
 
 
+#: The peer knobs at the values that read Eq. peerloss literally (α = 1 from the first update, the exact CE, the
+#: student's lr as is, SURF's μ × batch unlabeled pairs): what ``strapper-paper`` always runs, and what every fit
+#: ran before the knobs existed (issue 24).
+PAPER_PEER = {"semi_peer_alpha": 1.0, "semi_peer_bounded": False, "semi_peer_warmup": 0.0, "semi_peer_ramp": 0.0,
+              "semi_peer_lr_scale": False, "semi_unlabeled_batch": "fixed"}  # fmt: skip
+#: ``SemiConfig.semi_unlabeled_batch`` values: per-member unlabeled minibatch of μ × the batch size or μ × the
+#: labeled minibatch.
+UNLABELED_BATCHES = ("fixed", "labeled")
+
+
 @dataclass(frozen=True)
 class SemiConfig:
     """Semi-supervised knobs; sources: SURF (``alinlab/SURF`` README and yaml) and STRAPPER §5."""
@@ -132,10 +142,34 @@ class SemiConfig:
     within ±0.009 (docs/benchmarks.md, ablation)."""
     semi_peer_alpha: float = 1.0
     """α of the peer term: Eq. peerloss has 1 (the paper's); 0 turns STRAPPER into NS-with-crops."""
+    semi_peer_bounded: bool = False
+    """Peer term on Liu & Guo's stable CE −(y·log(P + ε) + (1−y)·log(1−P + ε)), ε = 1e-5: each pair's ℓ(P(σ_n1), ỹ_n2)
+    ≤ −log ε ≈ 11.5 nats and its push fades past |logit| ≈ 11.5 (labeled, pseudo-label terms keep the exact CE);
+    False: Eq. peerloss's exact CE, unbounded as P → 0 or 1 on the wrong side (the paper states no bound)."""
+    semi_peer_warmup: float = 0.0
+    """Share of each student fit's updates (the schedule's, or with PEBBLE's early stop the most it may run) with
+    α = 0 before the ramp (Liu & Guo's code; the paper has none)."""
+    semi_peer_ramp: float = 0.0
+    """Share of the student's updates, after the warm-up, over which α rises linearly from 0 to
+    ``semi_peer_alpha`` (Liu & Guo's code); 0: full α from the end of the warm-up (the paper: from update 0)."""
+    semi_peer_lr_scale: bool = False
+    """Student's Adam lr is ``reward_lr / (1 + α_t)`` at each update, α_t the scheduled α (Liu & Guo's code);
+    False: ``reward_lr`` throughout (the paper)."""
+    semi_unlabeled_batch: str = "fixed"
+    """Unlabeled pairs per member minibatch, every SSL method: "fixed" is μ × ``reward_batch_size`` (SURF's, whatever
+    the labels); "labeled" is μ × the labeled minibatch fit draws, μ × min(``reward_batch_size``, labels)."""
     semi_iterations: int = 1
     """Teacher -> student rounds per call (ns, strapper); Algorithm 1 does one per feedback session."""
     semi_student_reinit: bool = False
     """Fresh student weights each round (Noisy Student) instead of continuing the teacher (Algorithm 1)."""
+
+    def __post_init__(self) -> None:
+        if self.semi_unlabeled_batch not in UNLABELED_BATCHES:
+            raise ValueError(f"semi_unlabeled_batch must be one of {', '.join(UNLABELED_BATCHES)}, "
+                             f"got {self.semi_unlabeled_batch!r}")  # fmt: skip
+        if not (0 <= self.semi_peer_warmup and 0 <= self.semi_peer_ramp and self.semi_peer_warmup
+                + self.semi_peer_ramp <= 1):  # fmt: skip
+            raise ValueError("semi_peer_warmup and semi_peer_ramp are shares of the updates: ≥ 0, summing to ≤ 1")
 
 
 @dataclass(frozen=True)
@@ -145,7 +179,8 @@ class LoopConfig:
     env: str = "walker_walk"
     """Environment name (learner.envs.ENV_NAMES)."""
     method: str = "pebble"
-    """Reward-learning method: sac (true reward, no feedback), pebble, pl, surf, cr, fixmatch, ns, strapper."""
+    """Reward-learning method: sac (true reward, no feedback), pebble, pl, surf, cr, fixmatch, ns, strapper,
+    strapper-paper (Eq. peerloss read literally, whatever the peer knobs say)."""
     seed: int = 0
     """Seeds env, networks, buffer sampling and the scripted teacher."""
     steps: int = 500_000

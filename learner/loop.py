@@ -40,7 +40,7 @@ from learner.teachers import (
 from learner.types import PairBatch, concat_pairs
 from learner.unsup import StateEntropyReward
 
-METHODS = ("sac", "pebble", "pl", "surf", "cr", "fixmatch", "ns", "strapper")
+METHODS = ("sac", "pebble", "pl", "surf", "cr", "fixmatch", "ns", "strapper", "strapper-paper")
 
 
 def seed_everything(seed: int) -> None:

@@ -3,21 +3,24 @@
 ``ns`` is Noisy Student (the teacher labels clean pairs, only the student sees noise); ``strapper`` has
 the teacher label augmented pairs and adds the peer term of Eq. peerloss to the student's loss. The
 teacher gets the whole schedule before it labels anything; the student starts from the teacher
-(Algorithm 1) unless ``semi_student_reinit``, and gets the whole schedule again.
+(Algorithm 1) unless ``semi_student_reinit``, and gets the whole schedule again. ``strapper`` reads the
+peer knobs of ``SemiConfig`` (bound, α schedule, lr scale, unlabeled batch); ``strapper-paper`` runs
+Eq. peerloss literally whatever they say.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from learner.augment import center_mask, peer_extra_loss
-from learner.config import SemiConfig
+from learner.augment import center_mask, peer_alpha, peer_extra_loss
+from learner.config import PAPER_PEER, SemiConfig
 from learner.reward_model import LabeledStep, RewardEnsemble
-from learner.semi_base import FitData, augment, checksum, crop_weights, fit, unlabeled_set
+from learner.semi_base import FitData, augment, checksum, crop_weights, fit, fit_updates, unlabeled_set
 from learner.unlabeled import PairSet
 
 #: Pairs per no-grad chunk when a teacher pseudo-labels the unlabeled set.
@@ -65,8 +68,13 @@ def self_train(model: RewardEnsemble, data: FitData, cfg: SemiConfig, rng: np.ra
             seed = int(rng.integers(2**31))
             student = RewardEnsemble(model.obs_dim, model.act_dim, model.cfg, seed, str(model.device))
         su = unlabeled_set(student, data, cfg, rng, useg=uk, truth=data.truth[kept])
+        total, base_lr = fit_updates(student, data), [g["lr"] for g in student.optimizer.param_groups]
 
-        def extra(step: LabeledStep, student=student, su=su, pk=pk) -> Tensor:
+        def extra(step: LabeledStep, student=student, su=su, pk=pk, total=total, base_lr=base_lr) -> Tensor:
+            a = peer_alpha(step.step, total, alpha, cfg.semi_peer_warmup, cfg.semi_peer_ramp) if alpha else 0.0
+            if cfg.semi_peer_lr_scale:  # Liu & Guo: lr / (1 + α_t); set before fit's optimizer.step of this update
+                for g, lr in zip(student.optimizer.param_groups, base_lr, strict=True):
+                    g["lr"] = lr / (1 + a)
             lu, yu = step.logits[:, :0], step.y[:, :0]  # (E, 0): no confident pseudo-label this round
             if su:
                 idx, seg = su.batch()
@@ -76,10 +84,14 @@ def self_train(model: RewardEnsemble, data: FitData, cfg: SemiConfig, rng: np.ra
             # Peer samples n2 drawn independently from the mixed minibatch (D_L ∪ D_U^k).
             m = step.logits.shape[1] + lu.shape[1]
             n2 = torch.as_tensor(rng.integers(0, m, size=(lu.shape[0], m)), device=lu.device)  # (E, B+U)
-            return peer_extra_loss(step.logits, step.y, lu, yu, n2, cfg.semi_lambda, alpha)
+            return peer_extra_loss(step.logits, step.y, lu, yu, n2, cfg.semi_lambda, a, cfg.semi_peer_bounded)
 
         before = checksum(teacher)
-        metrics = fit(student, data, rng, crop=crop, extra_loss=extra)
+        try:
+            metrics = fit(student, data, rng, crop=crop, extra_loss=extra)
+        finally:  # the next fit of this model (the loop's next session) starts from reward_lr again
+            for g, lr in zip(student.optimizer.param_groups, base_lr, strict=True):
+                g["lr"] = lr
         correct = account.report(conf)
         rounds.append({"pseudo_labels": len(kept), "pseudo_label_accuracy": correct["pseudo_label_accuracy"],
                        "teacher_checksum": before, "student_checksum": checksum(student), **metrics})  # fmt: skip
@@ -97,3 +109,9 @@ def ns(model, data, cfg, rng) -> dict:
 def strapper(model, data, cfg, rng) -> dict:
     """STRAPPER: soft pseudo-labels of augmented pairs, student on crops with Eq. peerloss (α peer term)."""
     return self_train(model, data, cfg, rng, teacher_aug=True, student_amp=False, alpha=cfg.semi_peer_alpha)
+
+
+def strapper_paper(model, data, cfg, rng) -> dict:
+    """STRAPPER with Eq. peerloss read literally (:data:`PAPER_PEER`), whatever the config's peer knobs say;
+    τ, μ, λ, crops and rounds still come from ``cfg``."""
+    return strapper(model, data, replace(cfg, **PAPER_PEER), rng)

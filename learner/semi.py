@@ -2,8 +2,9 @@
 
 Methods (STRAPPER §5.2): ``pebble`` (labels only), ``pl`` (confident pseudo-labels), ``surf`` (PL +
 temporal crop, Park et al. 2022), ``cr`` (consistency between two augmentations), ``fixmatch`` (weak
--> strong), and from ``learner/self_training.py`` ``ns`` (Noisy Student) and ``strapper``
-(self-training + peer regularization, Eq. peerloss). Every method trains the given model in place;
+-> strong), and from ``learner/self_training.py`` ``ns`` (Noisy Student), ``strapper`` (self-training +
+peer regularization, Eq. peerloss, with the config's peer knobs) and ``strapper-paper`` (Eq. peerloss read
+literally). Every method trains the given model in place;
 segments, label windows and schedules are described in ``learner/semi_base.py``.
 """
 
@@ -140,6 +141,7 @@ def fixmatch(model, data, cfg, rng) -> dict:
 
 METHODS["ns"] = self_training.ns
 METHODS["strapper"] = self_training.strapper
+METHODS["strapper-paper"] = self_training.strapper_paper
 
 
 def train_reward(
@@ -158,9 +160,9 @@ def train_reward(
 
     Segments are ``H + 2·margin`` steps, labels about the centre ``H``; ``updates`` minibatch updates
     per fit (None: PEBBLE's early stop). Returns ``fit``'s metrics plus ``pseudo_labels`` (distinct
-    unlabeled pairs kept at τ: for pl/surf/fixmatch at least once during the fit, for ns/strapper in
-    the last round), ``pseudo_label_accuracy`` (against the oracle), ``pseudo_label_candidates``,
-    ``confidence_hist`` / ``confidence_bins`` and, for ns and strapper, ``teacher_fit`` and per-round
+    unlabeled pairs kept at τ: for pl/surf/fixmatch at least once during the fit, for ns/strapper(-paper)
+    in the last round), ``pseudo_label_accuracy`` (against the oracle), ``pseudo_label_candidates``,
+    ``confidence_hist`` / ``confidence_bins`` and, for ns and strapper(-paper), ``teacher_fit`` and per-round
     ``iterations``. ``on_update`` is called after every minibatch update (learning curves).
     """
     if method not in METHODS:

@@ -8,6 +8,7 @@ early-stopping epochs when None).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -49,9 +50,30 @@ class FitData(NamedTuple):
 
 def unlabeled_set(model: RewardEnsemble, data: FitData, cfg: SemiConfig, rng: np.random.Generator,
                   useg: Tensor | None = None, truth: np.ndarray | None = None) -> UnlabeledSet:  # fmt: skip
-    """The unlabeled pairs as per-member minibatches of ``μ·B`` pairs."""
+    """The unlabeled pairs as per-member minibatches of ``μ·B`` pairs (B: ``semi_unlabeled_batch``'s)."""
     return UnlabeledSet(data.unlabeled if useg is None else useg, data.truth if truth is None else truth,
-                        model.ensemble_size, cfg.semi_mu * model.cfg.reward_batch_size, rng)  # fmt: skip
+                        model.ensemble_size, cfg.semi_mu * labeled_batch(model, data, cfg), rng)  # fmt: skip
+
+
+def labeled_batch(model: RewardEnsemble, data: FitData, cfg: SemiConfig) -> int:
+    """B of the unlabeled minibatch μ·B: ``reward_batch_size`` ("fixed"), or the labeled minibatch fit draws,
+    min(``reward_batch_size``, labels) ("labeled"; an epoch's last, ragged minibatch is not followed)."""
+    if cfg.semi_unlabeled_batch == "fixed":
+        return model.cfg.reward_batch_size
+    return min(model.cfg.reward_batch_size, labeled_count(data))
+
+
+def labeled_count(data: FitData) -> int:
+    """Labels fit trains on (NaN, a skipped query, dropped)."""
+    return int((~np.isnan(np.asarray(data.y, np.float64))).sum())
+
+
+def fit_updates(model: RewardEnsemble, data: FitData) -> int:
+    """Updates one fit runs: the schedule's ``updates``, or with PEBBLE's early stop the most it may run,
+    ``reward_epochs`` passes of ceil(labels / batch) minibatches."""
+    if data.updates is not None:
+        return data.updates
+    return model.cfg.reward_epochs * math.ceil(labeled_count(data) / model.cfg.reward_batch_size)
 
 
 def core_confidences(model: RewardEnsemble, data: FitData, cfg: SemiConfig) -> np.ndarray:

@@ -26,7 +26,7 @@ COLUMNS = ("method", "labels", "seed", "accuracy", "trap_accuracy", "random_accu
            "pseudo_labels", "pseudo_label_accuracy", "train_accuracy", "teacher_train_accuracy", "updates",
            "fit_s", "test_pairs", "test_traps", "near_duplicates_dropped", "teacher", "label_accuracy")  # fmt: skip
 CURVE_COLUMNS = ("labels", "seed", "factor", "updates", "fit_s", "train_accuracy", "accuracy", "trap_accuracy")
-SELF_TRAINING = ("ns", "strapper")
+SELF_TRAINING = ("ns", "strapper", "strapper-paper")
 
 
 @dataclass(frozen=True)

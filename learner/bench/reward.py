@@ -35,6 +35,7 @@ from learner.bench.task import Shared
 from learner.config import (
     CPU_REWARD_NETS,
     CPU_SEMI_MU,
+    PAPER_PEER,
     RewardConfig,
     SemiConfig,
     reward_schedule,
@@ -48,7 +49,7 @@ from learner.unlabeled import PairSet
 
 DEFAULT_METHODS = ("pebble", "pl", "surf", "cr", "fixmatch", "ns", "strapper")
 #: Methods that fit a teacher and then a student in one call (learner.self_training).
-SELF_TRAINING = ("ns", "strapper")
+SELF_TRAINING = ("ns", "strapper", "strapper-paper")
 
 
 @dataclass(frozen=True)
@@ -244,6 +245,21 @@ def fit_task(source: Source, method: str, n: int, seed: int, cfg: BenchConfig, t
 
 # ----- the benchmark -----
 
+#: The peer knobs added after journals were committed (issue 24), at the values that reproduce the fits made before
+#: them (bit for bit): a journal's fingerprint holds a knob only when it is set off that value, so the journals
+#: written before the knobs stay valid and resumable, and any fit the knobs change is refused them.
+_BEFORE_PEER_KNOBS = {k: v for k, v in PAPER_PEER.items() if k != "semi_peer_alpha"}
+
+
+def journal_config(cfg: BenchConfig) -> dict:
+    """``asdict(cfg)`` as a journal fingerprints it: peer knobs at :data:`_BEFORE_PEER_KNOBS`' values left out."""
+    out = asdict(cfg)
+    for key, value in _BEFORE_PEER_KNOBS.items():
+        if getattr(cfg.semi, key) == value:
+            del out["semi"][key]
+    return out
+
+
 
 def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds: list[int], out: str | Path,
                   cfg: BenchConfig = BenchConfig(), pool_file: str | Path | None = None, teacher: str = "oracle",
@@ -284,7 +300,7 @@ def run_benchmark(env: str | None, labels: list[int], methods: list[str], seeds:
         data = ([pool.obs, pool.actions, pool.rewards, pool.group, pool.trap_pairs], None)
         loaded = pool
     cfg = family_config(env, cfg)
-    log = FitLog(out, fingerprint(*data, {"config": asdict(cfg), "teacher": teacher}))
+    log = FitLog(out, fingerprint(*data, {"config": journal_config(cfg), "teacher": teacher}))
     # Budget-major, then seed: consecutive tasks share a split (each worker caches the last one).
     keys = [(n, s, m) for n in labels for s in seeds for m in methods]
     # Fits in the journal (an earlier, stopped run of this command) are not run again.

@@ -5,7 +5,8 @@ writes ``DIR/tier.json`` (the runs, their wall time). The tiers:
 
 - ``validation``: pebble's accuracy against updates on the validation pools (pool seed 1), which the
   schedule in ``learner.config.REWARD_SCHEDULES`` was chosen from; the τ / α sweeps; the crop-start
-  pair the default was chosen from, and α again with those starts.
+  pair the default was chosen from, and α again with those starts; the peer-term variants of issue 24
+  (``peer-*-aligned-*``: literal, bounded, warm-up + ramp, labeled-size unlabeled batch, α = 0.1).
 - ``main``: walker_walk and button-press, all seven methods, 50-1000 labels, 10 paired seeds, oracle;
   and strapper with the validation sweep's α = 0.5 on the same seeds.
 - ``ablation``: aligned crop starts (the default) for the five crop methods on the main tier's pools,
@@ -28,6 +29,7 @@ from learner.bench.fit_log import read_journal
 from learner.bench.report import Baseline
 from learner.bench.reward import DEFAULT_METHODS, BenchConfig, paper_config, run_benchmark
 from learner.bench.runner import Runner
+from learner.config import PAPER_PEER
 
 MAIN_ENVS = ("walker_walk", "button-press")
 BREADTH_ENVS = ("quadruped_walk", "window-open", "door-open", "drawer-open")
@@ -76,6 +78,31 @@ def _validation() -> list[TierRun]:
         for alpha in (0.0, 0.1, 0.5):
             runs.append(TierRun(f"alpha{alpha:g}-aligned-{e}", e, ("strapper",), (50, 200), FIVE,
                                 sets={"pool_seed": 1, "semi_peer_alpha": alpha}, aligned_crops=True))  # fmt: skip
+        runs += _peer_runs(e)
+    return runs
+
+
+#: The peer-term variants of issue 24 (a peer term that cannot outweigh the labels), each on top of Eq. peerloss
+#: read literally: ``SemiConfig`` fields by name.
+PEER_VARIANTS: dict[str, dict] = {
+    "bounded": {"semi_peer_bounded": True},
+    "bounded-ramp": {"semi_peer_bounded": True, "semi_peer_warmup": 0.1, "semi_peer_ramp": 0.2},
+    "bounded-labeled": {"semi_peer_bounded": True, "semi_unlabeled_batch": "labeled"},
+    "bounded-ramp-labeled": {"semi_peer_bounded": True, "semi_peer_warmup": 0.1, "semi_peer_ramp": 0.2,
+                             "semi_unlabeled_batch": "labeled"},
+    "alpha0.1": {"semi_peer_alpha": 0.1},  # the ablation's pick (alpha0.1-aligned-*), pinned like the rest
+}  # fmt: skip
+
+
+def _peer_runs(env: str) -> list[TierRun]:
+    """The peer-term sweep on the validation pools, paired with aligned-{env} (aligned starts, 50/200 labels, five
+    seeds): ``strapper-paper`` (the literal form), then strapper with every peer knob pinned (PAPER_PEER plus the
+    variant) so a run keeps its meaning when strapper's defaults change."""
+    runs = [TierRun(f"peer-paper-aligned-{env}", env, ("strapper-paper",), (50, 200), FIVE, sets={"pool_seed": 1},
+                    aligned_crops=True)]  # fmt: skip
+    for name, knobs in PEER_VARIANTS.items():
+        runs.append(TierRun(f"peer-{name}-aligned-{env}", env, ("strapper",), (50, 200), FIVE,
+                            sets={"pool_seed": 1, **PAPER_PEER, **knobs}, aligned_crops=True))  # fmt: skip
     return runs
 
 

@@ -373,3 +373,28 @@ def test_a_run_without_pebble_is_reported_against_another_runs_pebble(pool, cach
     assert next(x for x in lines if x.startswith("| pebble |")) == f"| pebble | {acc(base).mean():.3f} |"
     d, lo, hi = paired_ci(acc(rows), acc(base))
     assert f"Δ {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" in next(x for x in lines if x.startswith("| surf |"))
+
+
+def test_committed_journals_keep_their_fingerprint_while_the_peer_knobs_read_the_paper():
+    # The fingerprint covers journal_config: issue 24's peer knobs count only off their literal values.
+    from pathlib import Path
+
+    from learner.bench.reward import family_config, journal_config
+    from learner.bench.tiers import TIERS, tier_config
+    from learner.config import PAPER_PEER
+
+    root, checked = Path(__file__).parents[2] / "docs" / "bench" / "reward", 0
+    for tier, runs in TIERS.items():
+        for r in runs:
+            path = root / tier / r.name / "config.json"
+            if not path.exists():
+                continue
+            want = json.loads(path.read_text())  # written before the knobs, or with them (a later report)
+            knobs = {k: v for k, v in PAPER_PEER.items() if k != "semi_peer_alpha"}
+            want["semi"] = {k: v for k, v in want["semi"].items() if k not in knobs or knobs[k] != v}
+            assert json.loads(json.dumps(journal_config(family_config(r.env, tier_config(r))))) == want, r.name
+            checked += 1
+    assert checked >= 30
+    cfg = quick_config()
+    bounded = journal_config(replace(cfg, semi=replace(cfg.semi, semi_peer_bounded=True)))["semi"]
+    assert bounded["semi_peer_bounded"] is True and "semi_peer_ramp" not in bounded and "semi_peer_alpha" in bounded

@@ -126,3 +126,29 @@ def test_a_baseline_is_read_from_the_named_runs_journal_beside_this_tier(tmp_pat
     got = baseline_of(run, "ablation", tmp_path / "ablation")
     assert (got.name, got.rows, len(got.curve)) == ("main-walker_walk", [row], 1)
     assert baseline_of(next(r for r in TIERS["main"] if r.name == "main-walker_walk"), "main", tmp_path) is None
+
+
+def test_the_peer_sweep_pairs_with_aligned_strapper_and_pins_every_knob():
+    from dataclasses import replace
+
+    from learner.bench.tiers import PEER_VARIANTS
+    from learner.config import PAPER_PEER
+
+    runs = {r.name: r for r in TIERS["validation"]}
+    for env in ("walker_walk", "button-press"):
+        base = runs[f"aligned-{env}"]  # strapper at α = 1 with aligned starts: what every variant pairs with
+        peer = [r for r in runs.values() if r.name.startswith("peer-") and r.env == env]
+        assert len(peer) <= 6 and {r.name for r in peer} == {f"peer-{v}-aligned-{env}" for v in
+                                                             ("paper", *PEER_VARIANTS)}  # fmt: skip
+        for r in peer:
+            assert (r.labels, r.seeds, r.teacher, r.aligned_crops) == (base.labels, base.seeds, base.teacher, True)
+            cfg = tier_config(r)
+            # The peer knobs are all that differs from aligned-{env} (pool, split, schedule, τ, crops equal).
+            assert replace(cfg, semi=replace(cfg.semi, **PAPER_PEER)) == tier_config(base)
+        paper = runs[f"peer-paper-aligned-{env}"]
+        assert paper.methods == ("strapper-paper",) and tier_config(paper) == tier_config(base)
+        for name, knobs in PEER_VARIANTS.items():
+            r = runs[f"peer-{name}-aligned-{env}"]
+            assert r.methods == ("strapper",) and set(PAPER_PEER) <= set(r.sets)  # pinned: defaults may change
+            assert {k: getattr(tier_config(r).semi, k) for k in PAPER_PEER} == {**PAPER_PEER, **knobs}
+    assert PEER_VARIANTS["bounded-ramp"] == {"semi_peer_bounded": True, "semi_peer_warmup": 0.1, "semi_peer_ramp": 0.2}

@@ -134,7 +134,7 @@ def test_amplitude_scaling_range_and_scope():
 
 def test_unknown_method_lists_valid():
     model, lab, y, unl = _problem()
-    with pytest.raises(ValueError, match="cr, fixmatch, ns, pebble, pl, strapper, surf"):
+    with pytest.raises(ValueError, match="cr, fixmatch, ns, pebble, pl, strapper, strapper-paper, surf"):
         train_reward("mixmatch", model, lab, y, unl, SCFG, np.random.default_rng(0))
 
 
