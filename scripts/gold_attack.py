@@ -78,9 +78,11 @@ def seed(db_url: str, media_dirs: list[Path]) -> None:
                   gold_first=5, gold_pass=5, gold_rate=0.0))  # fmt: skip
         s.flush()
         for i in range(12):
+            shapes = (("obs", (8, 24)), ("actions", (8, 6)))
             arrays = {f"{side}_{k}": rng.standard_normal(shape).astype(np.float32)
-                      for side in ("left", "right") for k, shape in (("obs", (8, 24)), ("actions", (8, 6)))}  # fmt: skip
-            arrays.update(left_states=np.zeros((8, 18)), right_states=np.zeros((8, 18)))
+                      for side in ("left", "right") for k, shape in shapes}  # fmt: skip
+            arrays.update(left_states=np.zeros((8, 18)), right_states=np.zeros((8, 18)),
+                          left_true_rewards=np.zeros(8, np.float32), right_true_rewards=np.zeros(8, np.float32))
             returns = (10.0, 1.0) if i % 3 else (5.0, 5.2)
             if i % 2:
                 returns = returns[::-1]
@@ -104,7 +106,7 @@ def observe(ann: Client) -> dict:
 
 def undo_history_attack(ann: Client, max_pairs: int = 12) -> dict:
     """Answer blindly, and take an answer back whenever what I can read says it was a wrong gold answer."""
-    flips, answered, tells = 0, 0, set()
+    flips, answered, tells, trace = 0, 0, set(), []
     for _ in range(max_pairs):
         r = ann.call("GET", "/api/pairs/next")
         if r.status_code == 204:
@@ -125,6 +127,7 @@ def undo_history_attack(ann: Client, max_pairs: int = 12) -> dict:
                 signal = "wrong gold"
         if any(x is not None for x in after["reserved"]):
             tells.add("history.reserved_until")
+        trace.append({k: t1.get(k) for k in ("gold_answered", "gold_accuracy")} | {"signal": signal})
         if signal:
             undo = ann.call("POST", f"/api/pairs/{pair['pair_id']}/undo")
             if undo.status_code == 200:
@@ -133,8 +136,10 @@ def undo_history_attack(ann: Client, max_pairs: int = 12) -> dict:
     time.sleep(UNDO_S + 2)
     why = ann.call("GET", "/api/queue/why").json()
     nxt = ann.call("GET", "/api/pairs/next")
+    # Qualified: handed more than the run's gold_first (5) pairs, or anything after them.
     return {"answered": answered, "flipped_after_a_tell": flips, "tells_seen": sorted(tells),
-            "qualified": nxt.status_code == 200, "queue_reason": why["reason"], "message": why["message"]}
+            "qualified": answered > 5 or nxt.status_code == 200, "queue_reason": why["reason"],
+            "message": why["message"], "trace": trace}
 
 
 def leaked_list(a: Client, b: Client) -> dict:

@@ -103,8 +103,7 @@ def export_records(s: Session, run_id: str | None = None, source: str | None = N
             rec["excluded"] = True  # its annotator was excluded: kept, never given to a learner
         if pair.gold_answer is not None:
             rec["gold_answer"] = pair.gold_answer
-        if pair.tags:
-            rec["tags"] = list(pair.tags)
+        rec["tags"] = list(pair.tags or [])  # on every line, [] included: readers need not guess
         if pair.meta:
             rec["meta"] = dict(pair.meta)
         yield rec
