@@ -24,6 +24,31 @@ def bench_group() -> None:
     """Headless benchmarks; each writes its results into --out."""
 
 
+@bench_group.command("returns")
+@click.option("--study", required=True, help="A study of learner/bench/returns.py STUDIES, e.g. calibrate-walker_walk.")
+@click.option("--out", type=click.Path(file_okay=False), required=True, help="The study's folder (its journal).")
+@click.option("--arms", default="", help="Comma-separated arms: one slice of the study (default: all).")
+@click.option("--seeds", default="", help="Comma-separated seeds: one slice of the study (default: all).")
+@click.option("--jobs", type=click.IntRange(min=0), default=0, help="Parallel runs (0: one per core).")
+@click.option("--report-only", is_flag=True, help="Only rewrite summary.json, table.md and eval.png from the journal.")
+@click.option("--minutes", type=click.FloatRange(min=0.1), default=None,
+              help="End this slice after M minutes: unfinished runs checkpoint and go on at the next call.")
+def returns_command(study, out, arms, seeds, jobs, report_only, minutes) -> None:
+    """The return study in slices: every finished (arm, seed) run is journaled in OUT/runs.jsonl."""
+    from learner.bench.returns import STUDIES, run_study
+
+    if study not in STUDIES:
+        raise click.BadParameter(f"unknown study {study!r}; choose one of {', '.join(STUDIES)}", param_hint="--study")
+    try:
+        summary = run_study(study, out, [a for a in arms.split(",") if a] or None, _int_list(seeds) or None, jobs,
+                            report_only, minutes=minutes)  # fmt: skip
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
+    left = "; ".join(f"{k} at step {v:,}" for k, v in summary["unfinished"].items())
+    click.echo(f"{len(summary['runs'])} runs in the journal; report in {out}/table.md"
+               + (f"; unfinished (same command goes on): {left}" if left else ""))
+
+
 @bench_group.command("loop")
 @click.option("--env", "env", type=click.Choice(ENV_NAMES), default="walker_walk", show_default=True)
 @click.option("--method", default="pebble", show_default=True,

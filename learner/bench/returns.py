@@ -1,0 +1,250 @@
+"""`preflab bench returns`: the return study (issue 24, item 4), journaled so it runs in slices.
+
+A study is a named set of arms (a method and its ``--set`` lines) × paired seeds on one env, at one
+horizon and label budget: every arm of a seed gets the same env and network seeds. Each finished
+(arm, seed) run is appended to ``OUT/runs.jsonl`` with the fingerprint of its config, so the same
+command resumes a stopped study (a journal of another config is refused), ``--arms`` / ``--seeds`` run
+one slice of it, and ``--report-only`` rewrites ``summary.json``, ``table.md`` and ``eval.png`` from what
+the journal holds. ``--minutes M`` ends a slice after M minutes: each unfinished run checkpoints
+(``OUT/partial/<arm>-<seed>/``, the learner's own checkpoints and its metrics so far) and the next slice
+goes on from there, so a run longer than a slice still ends. Runs are ``bench loop``'s learner,
+deterministic evaluation included.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from learner.bench import loop as bench_loop
+from learner.bench.loop import _run_local, _summarise, make_config
+from learner.bench.plots import plot_eval
+from learner.config import RunConfig
+from learner.envs import ENVS
+
+EVAL = ("eval_every=10000", "eval_episodes=10")  # B-Pref's evaluation schedule
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One row of the study: a method and the config lines that make it this arm."""
+
+    name: str
+    method: str
+    sets: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Study:
+    """An env, a horizon, a label budget, the arms and the paired seeds."""
+
+    env: str
+    steps: int
+    budget: int
+    arms: tuple[Arm, ...]
+    seeds: tuple[int, ...]
+    sets: tuple[str, ...] = EVAL
+    preset: str = "cpu"
+
+
+SAC = Arm("sac", "sac")
+#: SAC on the true reward, 2 seeds, long: where on this machine has it learned the task? (step 1)
+STUDIES: dict[str, Study] = {
+    f"calibrate-{env}": Study(env, 200_000, 0, (SAC,), (0, 1)) for env in ("button-press", "walker_walk")
+}
+
+
+def study_arms(study: Study, names: list[str] | None) -> list[Arm]:
+    """The arms named (all when None); ValueError naming an unknown one."""
+    known = {a.name: a for a in study.arms}
+    bad = [n for n in names or [] if n not in known]
+    if bad:
+        raise ValueError(f"unknown arm {bad[0]!r}; this study has {', '.join(known)}")
+    return [known[n] for n in names] if names else list(study.arms)
+
+
+def arm_config(study: Study, arm: Arm, seed: int, threads: int) -> RunConfig:
+    """The run's config: the preset, the study's horizon and budget, its lines, then the arm's."""
+    return make_config(study.env, arm.method, seed, study.steps, study.budget, study.preset,
+                       [*study.sets, *arm.sets], threads)  # fmt: skip
+
+
+def fingerprint(cfg: RunConfig) -> str:
+    """What a journaled run must match to be reused: every config field (threads aside)."""
+    d = cfg.as_dict()
+    d.get("loop", {}).pop("threads", None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def read_journal(out: Path) -> dict[tuple[str, int], dict]:
+    """``(arm, seed) -> journal entry`` of ``out/runs.jsonl`` (a torn last line is skipped)."""
+    path = out / "runs.jsonl"
+    entries: dict[tuple[str, int], dict] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                e = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a kill: that run is simply run again
+            entries[(e["arm"], e["seed"])] = e
+    return entries
+
+
+def _append(out: Path, entry: dict) -> None:
+    with open(out / "runs.jsonl", "a") as f:  # one line per run, flushed and synced before the next
+        f.write(json.dumps(entry, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _study_worker(cfg: RunConfig, run_dir: str, deadline: float | None, slice_steps: int | None = None) -> dict:
+    """One run, from its checkpoint if a slice before left one, until it ends, ``deadline`` (epoch s)
+    passes or it has taken ``slice_steps`` more steps. Finished: bench loop's result (records, timings,
+    wall time over every slice). Not yet: ``{"unfinished": step}``, checkpoint and metrics left in ``run_dir``."""
+    from learner.checkpoint import latest_checkpoint
+    from learner.loop import Learner
+    from learner.metrics import JsonlSink
+
+    folder = Path(run_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    part, spent_file = folder / "metrics.jsonl", folder / "wall_s.json"
+    spent = json.loads(spent_file.read_text()) if spent_file.exists() else {"wall_s": 0.0, "eval_s": 0.0}
+    resumed = latest_checkpoint(folder / "checkpoints") is not None
+    learner = Learner.resume(cfg, folder / "checkpoints")  # a fresh learner when there is no checkpoint
+    if resumed and part.exists():  # records after the checkpoint come again: keep those up to it only
+        step = learner.step_count
+        kept = [x for x in part.read_text().splitlines() if x and json.loads(x).get("env_step", 0) <= step]
+        part.write_text("".join(k + "\n" for k in kept))
+    sink = JsonlSink(str(part), method=cfg.loop.method, seed=cfg.loop.seed)
+    learner.sink = sink
+    t0, eval0 = time.perf_counter(), learner.timings.get("eval", 0.0)
+
+    def tick(n: int) -> None:
+        if learner.step_count % 100 == 0 and bench_loop._progress is not None:
+            with bench_loop._progress.get_lock():
+                bench_loop._progress.value += 100
+
+    start = learner.step_count
+
+    def stop() -> bool:
+        late = deadline is not None and time.time() > deadline
+        return late or (slice_steps is not None and learner.step_count - start >= slice_steps)
+
+    learner.run(progress=tick, should_stop=stop)
+    sink.close()
+    spent = {"wall_s": spent["wall_s"] + time.perf_counter() - t0,
+             "eval_s": spent["eval_s"] + learner.timings.get("eval", 0.0) - eval0}  # fmt: skip
+    spent_file.write_text(json.dumps(spent))
+    if learner.step_count < cfg.loop.steps:
+        return {"unfinished": learner.step_count}
+    records = [json.loads(x) for x in part.read_text().splitlines() if x]
+    acc = learner.last_accuracy
+    return {"method": cfg.loop.method, "seed": cfg.loop.seed, "steps": learner.step_count, **spent,
+            "steps_per_s": learner.step_count / max(1e-9, spent["wall_s"] - spent["eval_s"]),
+            "labels_used": learner.labels_used, "reward_accuracy": None if acc != acc else acc,
+            "timings_s": learner.timings, "records": records}  # fmt: skip
+
+
+def run_study(name: str, out: str | Path, arms: list[str] | None = None, seeds: list[int] | None = None,
+              jobs: int = 0, report_only: bool = False, show_progress: bool = True,
+              study: Study | None = None, minutes: float | None = None) -> dict:  # fmt: skip
+    """Run the (arm, seed) runs of study ``name`` the journal lacks (for at most ``minutes``; unfinished
+    runs go on in the next slice), then write the report from the journal. ``study`` overrides the
+    registry (tests). Returns the summary, with ``unfinished``: ``{"arm seed": env step}``."""
+    study = study or STUDIES[name]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    chosen = study_arms(study, arms)
+    seeds = list(study.seeds) if seeds is None else seeds
+    journal = read_journal(out)
+    todo = []
+    for seed in seeds:
+        for arm in chosen:
+            cfg = arm_config(study, arm, seed, threads=1)
+            fp = fingerprint(cfg)
+            done = journal.get((arm.name, seed))
+            if done is not None and done["fingerprint"] != fp:
+                raise ValueError(f"{out / 'runs.jsonl'} holds {arm.name} seed {seed} with another config "
+                                 "(use another --out, or delete that line)")  # fmt: skip
+            if done is None and not report_only:
+                todo.append((arm, seed, cfg, fp))
+    unfinished: dict[str, int] = {}
+    if todo:
+        jobs = jobs or min(len(todo), os.cpu_count() or 1)
+        threads = max(1, (os.cpu_count() or 1) // jobs)
+        deadline = None if minutes is None else time.time() + 60 * minutes
+        tasks = [((arm.name, seed), _study_worker, (arm_config(study, arm, seed, threads),
+                                                     str(_partial(out, arm.name, seed, fp)), deadline))
+                 for arm, seed, _, fp in todo]  # fmt: skip
+        fps = {(arm.name, seed): fp for arm, seed, _, fp in todo}
+        for (arm_name, seed), result in _run_local(tasks, jobs, study.steps * len(todo), show_progress):
+            if isinstance(result, Exception):
+                raise RuntimeError(f"{arm_name} seed {seed} failed: {result}") from result
+            if "unfinished" in result:
+                unfinished[f"{arm_name} {seed}"] = result["unfinished"]
+                continue
+            _append(out, {"arm": arm_name, "seed": seed, "fingerprint": fps[(arm_name, seed)], "result": result})
+            shutil.rmtree(_partial(out, arm_name, seed, fps[(arm_name, seed)]), ignore_errors=True)
+    return {**write_report(study, name, out), "unfinished": unfinished}
+
+
+def _partial(out: Path, arm: str, seed: int, fp: str) -> Path:
+    """Where an unfinished run keeps its checkpoints and metrics (the fingerprint: a new config starts over)."""
+    return out / "partial" / f"{arm}-{seed}-{fp}"
+
+
+def write_report(study: Study, name: str, out: Path) -> dict:
+    """summary.json, table.md and eval.png from the journal; runs are named by arm, not by method."""
+    journal = read_journal(out)
+    order = [(a.name, s) for s in study.seeds for a in study.arms if (a.name, s) in journal]
+    runs, records = [], []
+    for arm, seed in order:
+        result = dict(journal[(arm, seed)]["result"])
+        records += [{**r, "method": arm} for r in result.pop("records")]
+        runs.append({**result, "method": arm, "arm_method": result["method"]})
+    arms = [{"name": a.name, "method": a.method, "sets": list(a.sets)} for a in study.arms]
+    summary = {"study": name, "env": study.env, "steps": study.steps, "budget": study.budget, "arms": arms,
+               **_summarise(records, runs)}
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    os.replace(tmp, out / "summary.json")
+    (out / "table.md").write_text(markdown(summary))
+    if records:
+        plot_eval(records, out / "eval.png", title=f"{name}: {study.env}, {study.steps:,} steps, evaluation",
+                  success=ENVS[study.env].family == "metaworld")  # fmt: skip
+    return summary
+
+
+def _fmt(x: dict | None, key: str = "mean") -> str:
+    if not x or x.get(key) is None:
+        return "—"
+    lo, hi = x.get(f"{key}_ci", [None, None])
+    return f"{x[key]:.3g}" + (f" [{lo:.3g}, {hi:.3g}]" if lo is not None else "")
+
+
+def markdown(summary: dict) -> str:
+    """One row per arm: final return / success (mean and IQM, 95 % CIs), AUC, Δ vs pebble, wall time."""
+    head = f"# {summary['study']} ({summary['env']}, {summary['steps']:,} steps, budget {summary['budget']})"
+    lines = [head, "",
+             "Deterministic evaluation (mean action, true reward); bootstrap 95 % CIs over seeds; Δ paired by seed.",
+             "",
+             "| arm | seeds | final return | IQM | final success | AUC (return) | Δ final return vs pebble | wall s |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    walls: dict[str, list[float]] = {}
+    for r in summary["runs"]:
+        walls.setdefault(r["method"], []).append(r["wall_s"])
+    for arm, m in summary["methods"].items():
+        fr = m.get("final_return", {})
+        vs = m.get("vs_pebble", {}).get("final_return")
+        delta = "—"
+        if vs and vs["ci"][0] is not None:
+            delta = f"{vs['diff']:+.3g} [{vs['ci'][0]:+.3g}, {vs['ci'][1]:+.3g}] {vs['verdict']}"
+        lines.append(f"| {arm} | {fr.get('seeds', 0)} | {_fmt(fr)} | {_fmt(fr, 'iqm')} | "
+                     f"{_fmt(m.get('final_success'))} | {_fmt(m.get('auc'))} | {delta} | "
+                     f"{sum(walls.get(arm, [])):,.0f} |")  # fmt: skip
+    return "\n".join(lines) + "\n"

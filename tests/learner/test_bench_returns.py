@@ -1,0 +1,70 @@
+"""The return study's journal: slices resume, a changed config is refused, the report pairs arms by seed."""
+
+import json
+
+import pytest
+
+from learner.bench.returns import Arm, Study, arm_config, fingerprint, read_journal, run_study
+from tests.learner.test_bench_loop import TINY
+
+STUDY = Study("cartpole_swingup", 300, 20, (Arm("sac", "sac"), Arm("pebble", "pebble")), (0, 1), tuple(TINY))
+
+
+@pytest.mark.slow  # four tiny real runs in a spawned pool
+def test_a_study_runs_in_slices_and_reports_from_its_journal(tmp_path):
+    first = run_study("tiny", tmp_path, arms=["sac"], study=STUDY, jobs=1, show_progress=False)
+    assert [(r["method"], r["seed"]) for r in first["runs"]] == [("sac", 0), ("sac", 1)]
+    lines = (tmp_path / "runs.jsonl").read_text().splitlines()
+    summary = run_study("tiny", tmp_path, study=STUDY, jobs=2, show_progress=False)  # the rest only
+    again = (tmp_path / "runs.jsonl").read_text().splitlines()
+    assert again[:2] == lines and len(again) == 4  # sac was not run again
+    assert {(r["method"], r["seed"]) for r in summary["runs"]} == {(a, s) for a in ("sac", "pebble") for s in (0, 1)}
+    assert all([e["env_step"] for e in r["eval"]] == [200, 300] for r in summary["runs"])
+    assert summary["methods"]["sac"]["vs_pebble"]["final_return"]["seeds"] == 2
+    table = (tmp_path / "table.md").read_text()
+    assert "| sac | 2 |" in table and "| pebble | 2 |" in table
+    assert (tmp_path / "eval.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # --report-only runs nothing and writes the same summary
+    again_summary = run_study("tiny", tmp_path, study=STUDY, report_only=True, show_progress=False)
+    assert again_summary.pop("unfinished") == {}
+    assert again_summary == json.loads((tmp_path / "summary.json").read_text())
+    # A journal made with another config is refused, naming the run
+    changed = Study(**{**STUDY.__dict__, "sets": (*TINY, "hidden_dim=8")})
+    with pytest.raises(ValueError, match="sac seed 0 with another config"):
+        run_study("tiny", tmp_path, study=changed, show_progress=False)
+
+
+def test_arms_share_seeds_and_fingerprints_ignore_threads(tmp_path):
+    a = arm_config(STUDY, STUDY.arms[0], 1, threads=1)
+    b = arm_config(STUDY, STUDY.arms[1], 1, threads=2)
+    assert a.loop.seed == b.loop.seed == 1 and a.loop.steps == b.loop.steps == 300
+    assert fingerprint(a) == fingerprint(arm_config(STUDY, STUDY.arms[0], 1, threads=2))
+    assert fingerprint(a) != fingerprint(b)
+    (tmp_path / "runs.jsonl").write_text('{"arm": "sac", "seed": 0, "fingerprint": "x", "result": {}}\n{"arm": "sa')
+    assert list(read_journal(tmp_path)) == [("sac", 0)]  # a line torn by a kill is skipped
+    with pytest.raises(ValueError, match="unknown arm 'nope'"):
+        run_study("tiny", tmp_path, arms=["nope"], study=STUDY)
+
+
+@pytest.mark.slow  # two tiny real runs, one of them in four slices
+def test_a_run_cut_into_slices_goes_on_from_each_checkpoint(tmp_path):
+    """A sliced run has the uncut run's schedule (evaluations, sessions, labels); it is not bit-identical:
+    the episode in progress at a checkpoint starts over (learner/loop_state.py)."""
+    from learner.bench.returns import _study_worker
+
+    cfg = arm_config(Study(**{**STUDY.__dict__, "sets": (*TINY, "checkpoint_every=50")}), STUDY.arms[1], 0, 1)
+    whole = _study_worker(cfg, str(tmp_path / "whole"), None)
+    steps, result = [], {"unfinished": 0}
+    while "unfinished" in result:
+        result = _study_worker(cfg, str(tmp_path / "sliced"), None, slice_steps=80)
+        steps.append(result.get("unfinished", result.get("steps")))
+        assert len(steps) < 10
+    assert steps == [80, 160, 240, 300]  # each slice went on from the last one's checkpoint
+
+    def evals(res):
+        return [(e["env_step"], e["labels_used"]) for e in res["records"] if e["event"] == "eval"]
+
+    assert evals(result) == evals(whole) == [(200, 10), (300, 20)]  # every evaluation once, none repeated
+    fb = [e["env_step"] for e in result["records"] if e["event"] == "feedback"]
+    assert fb == [e["env_step"] for e in whole["records"] if e["event"] == "feedback"]
+    assert result["labels_used"] == whole["labels_used"] > 0
