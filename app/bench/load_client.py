@@ -44,8 +44,13 @@ def annotate(base: str, opener, token: str, start: float, seconds: float, pace: 
         t0 = time.perf_counter()
         resp = opener.open(base + "/api/pairs/next")
         out["next"].append(time.perf_counter() - t0)
-        if resp.status == 204:
-            break
+        if resp.status == 204:  # as the page does: a wait the server names is waited out, else the queue is done
+            why = json.load(opener.open(base + "/api/queue/why"))
+            if why["reason"] != "checking":  # checking: qualification answers settle at the undo window's end
+                break
+            time.sleep(min(float(why["retry_after_s"]), max(0.0, until - time.time())))
+            due = max(due, time.time())
+            continue
         pid = json.load(resp)["pair_id"]
         req = urllib.request.Request(base + f"/api/pairs/{pid}/label", data=b'{"choice":"left"}', method="POST",
                                      headers={"Content-Type": "application/json", "X-CSRFToken": token})  # fmt: skip
