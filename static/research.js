@@ -1,5 +1,6 @@
 // Researcher dashboard: runs table and controls, live curves from Metric rows, pseudo-labels, agreement.
 import { button } from "./ui.js";
+import { lineChart } from "./charts.js";
 const $ = (id) => document.getElementById(id);
 const csrf = document.querySelector('meta[name="csrf-token"]').content;
 const POLL_MS = 5000;
@@ -96,32 +97,6 @@ function selectRun(id) {
 let instructionShown = null; // the selected run's instruction as last put in the box (not overwritten while typing)
 
 // A line chart on a canvas: axes with min/max ticks, one series, no library (CSP allows none).
-function lineChart(canvas, xs, ys, yFixed) {
-  const ctx = canvas.getContext("2d");
-  const W = canvas.width, H = canvas.height, P = 36;
-  ctx.clearRect(0, 0, W, H);
-  ctx.font = "11px system-ui, sans-serif";
-  ctx.fillStyle = "#666";
-  const pts = xs.map((x, i) => [x, ys[i]]).filter(([x, y]) => y !== null && Number.isFinite(y));
-  if (!pts.length) { ctx.fillText("no data yet", W / 2 - 30, H / 2); return; }
-  const x0 = Math.min(...pts.map((p) => p[0])), x1 = Math.max(...pts.map((p) => p[0])) || 1;
-  const y0 = yFixed ? yFixed[0] : Math.min(...pts.map((p) => p[1]));
-  const y1 = yFixed ? yFixed[1] : Math.max(...pts.map((p) => p[1]));
-  const sx = (x) => P + ((x - x0) / (x1 - x0 || 1)) * (W - 2 * P);
-  const sy = (y) => H - P + ((y - y0) / (y1 - y0 || 1)) * -(H - 2 * P);
-  ctx.strokeStyle = "#bbb";
-  ctx.beginPath(); ctx.moveTo(P, P / 2); ctx.lineTo(P, H - P); ctx.lineTo(W - P / 2, H - P); ctx.stroke();
-  ctx.fillText(String(+y1.toFixed(2)), 2, sy(y1) + 4);
-  ctx.fillText(String(+y0.toFixed(2)), 2, sy(y0));
-  ctx.fillText(String(x0), P, H - P + 14);
-  ctx.fillText(String(x1), W - P - 20, H - P + 14);
-  ctx.strokeStyle = "#2563eb";
-  ctx.lineWidth = 2;
-  ctx.beginPath();
-  pts.forEach(([x, y], i) => (i ? ctx.lineTo(sx(x), sy(y)) : ctx.moveTo(sx(x), sy(y))));
-  ctx.stroke();
-}
-
 function barChart(canvas, edges, counts, threshold) {
   const ctx = canvas.getContext("2d");
   const W = canvas.width, H = canvas.height, P = 30;
@@ -156,11 +131,13 @@ async function refresh() {
     $("cap-return-steps").textContent = `${what} vs env steps`;
     $("cap-return-labels").textContent = `${what} vs labels`;
     $("cap-success").textContent = `${evals.length ? "Evaluation" : "Training-episode"} success rate vs env steps`;
-    lineChart($("plot-return-steps"), of(curve, "env_step"), of(curve, "episode_return"));
-    lineChart($("plot-return-labels"), of(curve, "labels_used"), of(curve, "episode_return"));
-    lineChart($("plot-success"), of(curve, "env_step"), of(curve, "success"), [0, 1]);
+    const ret = evals.length ? "eval return (true reward)" : "episode return (true reward)";
+    lineChart($("plot-return-steps"), of(curve, "env_step"), of(curve, "episode_return"), { x: "env steps", y: ret });
+    lineChart($("plot-return-labels"), of(curve, "labels_used"), of(curve, "episode_return"), { x: "labels", y: ret });
+    lineChart($("plot-success"), of(curve, "env_step"), of(curve, "success"), { x: "env steps", y: "success rate" }, [0, 1]);
     const fits = points.filter((p) => p.kind !== "eval");
-    lineChart($("plot-accuracy"), of(fits, "labels_used"), of(fits, "reward_accuracy"), [0, 1]);
+    lineChart($("plot-accuracy"), of(fits, "labels_used"), of(fits, "reward_accuracy"),
+      { x: "labels", y: "held-out accuracy" }, [0, 1]);
     const pseudo = await api("GET", `/api/runs/${encodeURIComponent(selected)}/pseudo`);
     const round = pseudo.status === 200 && pseudo.data.length ? pseudo.data[pseudo.data.length - 1] : null;
     barChart($("plot-pseudo"), round ? round.histogram.edges : [], round ? round.histogram.counts : [], round ? round.threshold : 1);
