@@ -250,22 +250,6 @@ def let_in(session: Session, run_id: str, name: str, now: datetime) -> dict:
     return {"name": name, "run_id": run_id, "qualification": "passed"}
 
 
-def gold_accuracy(session: Session, annotator_id: int, run_id: str | None = None,
-                  settled_before: datetime | None = None) -> tuple[int, int]:  # fmt: skip
-    """(right, answered) over my gold answers given before ``settled_before`` (of one run, or of every run)."""
-    q = (
-        select(Label.choice, Pair.gold_answer)
-        .join(Pair, Pair.id == Label.pair_id)
-        .where(Label.annotator_id == annotator_id, Pair.gold_answer.is_not(None))
-    )
-    if run_id is not None:
-        q = q.where(Pair.run_id == run_id)
-    if settled_before is not None:
-        q = q.where(Label.created_at < settled_before)
-    answers = session.exec(q).all()
-    return sum(c == g for c, g in answers), len(answers)
-
-
 def live_serve(session: Session, annotator_id: int, now: datetime, exclude: tuple[str, ...]) -> Pair | None:
     """A gold pair handed to me that I have not answered yet and whose serve has not run out."""
     row = session.exec(
