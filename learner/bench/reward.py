@@ -48,8 +48,6 @@ from learner.teachers import ScriptedTeacher, TeacherConfig, make_teacher
 from learner.unlabeled import PairSet
 
 DEFAULT_METHODS = ("pebble", "pl", "surf", "cr", "fixmatch", "ns", "strapper")
-#: Methods that fit a teacher and then a student in one call (learner.self_training).
-SELF_TRAINING = ("ns", "strapper", "strapper-paper")
 
 
 @dataclass(frozen=True)
