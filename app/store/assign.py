@@ -10,13 +10,15 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import exists, func, or_, select
+from sqlalchemy import case, exists, func, or_, select
+from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
 from app.store import gold, queries
-from app.store.models import Annotator, Label, Pair, Run
+from app.store.models import Annotator, Label, LetIn, Pair, Run
 
 
 def _draw(seed: str, annotator_id: int, n: int) -> float:
@@ -25,16 +27,64 @@ def _draw(seed: str, annotator_id: int, n: int) -> float:
     return int.from_bytes(digest[:8], "big") / 2**64
 
 
-def _runs_with_work(session: Session, now: datetime) -> list[Run]:
-    """Running runs that have ready pairs someone could be given, or gold pairs, oldest first (a stopped
-    run serves nothing: its learner is not there to use the answers)."""
-    has_work = exists().where(  # EXISTS stops at the first such pair of each run (few runs, many pairs)
-        Pair.run_id == Run.id,
-        Pair.render_status == "ready",
-        or_(Pair.labels_count < Pair.labels_wanted, Pair.gold_answer.is_not(None)),
+@dataclass(frozen=True)
+class _RunWork:
+    """A running run with work, and what the hand-out needs to know about me there."""
+
+    run: Run
+    gold_pairs: int | None  # None: not counted (the run has no qualification)
+    let_in: bool
+
+
+@dataclass(frozen=True)
+class _Me:
+    """What the hand-out needs to know about me, read with the runs."""
+
+    excluded: bool | None  # None: no such account
+    live_gold: str | None  # a gold pair handed to me, unanswered, whose serve has not run out
+    answered: int  # how many answers I have given (the gold draw's counter)
+    held: str | None  # my live reservation (the oldest), and its run
+    held_run: str | None
+
+
+_GOLD = aliased(Pair, name="gold")
+
+
+def _build_runs_query():
+    me, now, exclude = queries.ME, queries.NOW, queries.EXCLUDE
+    # EXISTS stops at the first such pair of each run; two of them, so each walks its own index (the open
+    # pairs' partial index, the gold index) instead of every pair of the run.
+    has_work = or_(
+        exists().where(Pair.run_id == Run.id, Pair.labels_count < Pair.labels_wanted, Pair.render_status == "ready"),
+        exists().where(_GOLD.run_id == Run.id, _GOLD.gold_answer.is_not(None), _GOLD.render_status == "ready"),
     )
-    return list(session.exec(select(Run).where(Run.status == "running", has_work)
-                             .order_by(Run.created_at, Run.id)).scalars())  # fmt: skip
+    gold_pairs = case((Run.gold_first > 0, select(func.count()).select_from(_GOLD)
+                       .where(_GOLD.run_id == Run.id, _GOLD.gold_answer.is_not(None)).scalar_subquery()))  # fmt: skip
+    let_in = exists().where(LetIn.run_id == Run.id, LetIn.annotator_id == me)
+    excluded = select(Annotator.excluded).where(Annotator.id == me).scalar_subquery()
+    answered = select(func.count()).select_from(Label).where(Label.annotator_id == me).scalar_subquery()
+    held = (select(Pair.run_id).where(Pair.reserved_by == me, Pair.reserved_until >= now, Pair.id.not_in(exclude))
+            .order_by(Pair.shown_at, Pair.id).limit(1))  # fmt: skip
+    return (
+        select(Run, gold_pairs, let_in, excluded, gold.live_serve_id(me, now, exclude), answered,
+               held.with_only_columns(Pair.id).scalar_subquery(), held.scalar_subquery())
+        .where(Run.status == "running", has_work)
+        .order_by(Run.created_at, Run.id)
+    )  # fmt: skip
+
+
+_RUNS_QUERY = _build_runs_query()  # built once (parameters me, now, exclude): it runs on every request for a pair
+
+
+def _runs_with_work(session: Session, annotator_id: int, now: datetime, exclude: tuple[str, ...]):
+    """``(runs, me)``: the running runs that have ready pairs someone could be given, or gold pairs, oldest
+    first (a stopped run serves nothing: its learner is not there to use the answers), each with its gold
+    count and whether I was let in; and what the hand-out needs to know about me (``_Me``). One statement."""
+    rows = session.exec(_RUNS_QUERY, params={"me": annotator_id, "now": now, "exclude": list(exclude)}).all()
+    if not rows:
+        return [], _Me(None, None, 0, None, None)
+    works = [_RunWork(run, gold_pairs, bool(let)) for run, gold_pairs, let, *_ in rows]
+    return works, _Me(*rows[0][3:])
 
 
 def next_pair(
@@ -45,23 +95,30 @@ def next_pair(
     exclude: tuple[str, ...] = (),
     seed: str = "",
     undo_s: float = 0,
-) -> Pair | None:
-    """Reserve (or hand out, for gold) the next pair for ``annotator_id``; None when there is none for me.
-    Gold answers younger than ``undo_s`` do not count toward qualification yet (``gold.qualification``)."""
-    me = session.get(Annotator, annotator_id)
-    if me is None or me.excluded:
+) -> tuple[Pair | None, Run | None]:
+    """Reserve (or hand out, for gold) the next pair for ``annotator_id`` and return it with its run;
+    ``(None, None)`` when there is none for me. Gold answers younger than ``undo_s`` do not count toward
+    qualification yet (``gold.qualification``)."""
+    works, me = _runs_with_work(session, annotator_id, now, exclude)
+    runs = {work.run.id: work.run for work in works}  # held here: the session keeps loaded rows weakly
+    pair = _next(session, annotator_id, now, lease_s, exclude, seed, undo_s, works, me)
+    return pair, runs.get(pair.run_id) if pair is not None else None
+
+
+def _next(session: Session, annotator_id: int, now: datetime, lease_s: int, exclude: tuple[str, ...], seed: str,
+          undo_s: float, works: list[_RunWork], me: _Me) -> Pair | None:  # fmt: skip
+    if me.excluded is None or me.excluded:
         return None
-    live = gold.live_serve(session, annotator_id, now, exclude)
-    if live is not None:
-        return live
+    if me.live_gold is not None:
+        return session.get(Pair, me.live_gold)
     allowed: list[str] = []
-    answered = None
     settled = now - timedelta(seconds=undo_s) if undo_s > 0 else None
-    for run in _runs_with_work(session, now):
-        q = gold.qualification(session, annotator_id, run, settled)
+    for work in works:
+        run = work.run
+        q = gold.qualification(session, annotator_id, run, settled, work.gold_pairs, work.let_in)
         # off: too few gold pairs to qualify anyone; provisional: none left for me, as of now
         provisional = q.status in ("off", "provisional")
-        if provisional and gold.scan_due(run, now) and (had := gold.gold_count(session, run.id)) < q.first:
+        if provisional and gold.scan_due(run, now) and (had := work.gold_pairs or 0) < q.first:
             if gold.ensure_gold(session, run, q.first, now, annotator_id) > had:  # new pairs made gold
                 q = gold.qualification(session, annotator_id, run, settled)
                 provisional = q.status in ("off", "provisional")
@@ -73,11 +130,7 @@ def next_pair(
         if q.status in ("failed", "pending"):
             continue
         if run.gold_rate > 0 and not provisional:  # provisional: nothing to draw until a new scan
-            if answered is None:
-                answered = session.exec(
-                    select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)
-                ).scalar_one()
-            if _draw(seed, annotator_id, answered + len(exclude)) < run.gold_rate:
+            if _draw(seed, annotator_id, me.answered + len(exclude)) < run.gold_rate:
                 pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed)
                 if pair is None:  # I have seen every gold pair: promote one more clear pair, if any
                     gold.ensure_gold(session, run, gold.gold_count(session, run.id) + 1, now, annotator_id)
@@ -87,4 +140,7 @@ def next_pair(
         allowed.append(run.id)
     if not allowed:
         return None
-    return queries.claim_next(session, annotator_id, now, lease_s, exclude, runs=tuple(allowed))
+    if me.held is not None and me.held_run in allowed:
+        return session.get(Pair, me.held)
+    # my live reservation, if any, is of a run I may not label now: look for another of mine
+    return queries.claim_next(session, annotator_id, now, lease_s, exclude, tuple(allowed), mine=me.held is not None)

@@ -187,10 +187,12 @@ def unanswered_gold(annotator_id: int):
     )  # fmt: skip
 
 
-def qualification(session: Session, annotator_id: int, run: Run, settled_before: datetime | None = None
-                  ) -> Qualification:  # fmt: skip
+def qualification(session: Session, annotator_id: int, run: Run, settled_before: datetime | None = None,
+                  gold_pairs: int | None = None, let_in: bool | None = None) -> Qualification:  # fmt: skip
     """My standing on ``run``, judged on gold answers given before ``settled_before`` only (the end of the
-    undo window: answers that can still change count for nothing; None: every answer).
+    undo window: answers that can still change count for nothing; None: every answer). ``gold_pairs``
+    (the run's gold count) and ``let_in`` (whether a researcher let me in): when the caller read them in
+    this transaction already; None: asked here.
 
     ``off``: the run has fewer than ``gold_first`` gold pairs (automatic ones a person could judge, or
     marked by a researcher): nobody is held to a handful of doubtful checks; my labels count.
@@ -205,9 +207,13 @@ def qualification(session: Session, annotator_id: int, run: Run, settled_before:
     first, needed = max(0, run.gold_first), min(max(0, run.gold_pass), max(0, run.gold_first))
     if first == 0:
         return Qualification("passed", 0, 0, 0, 0)
-    if gold_count(session, run.id) < first:
+    if (gold_count(session, run.id) if gold_pairs is None else gold_pairs) < first:
         return Qualification("off", 0, 0, needed, first)
-    if session.exec(select(LetIn.id).where(LetIn.run_id == run.id, LetIn.annotator_id == annotator_id)).first():
+    if let_in is None:
+        let_in = session.exec(
+            select(LetIn.id).where(LetIn.run_id == run.id, LetIn.annotator_id == annotator_id)
+        ).first() is not None
+    if let_in:
         return Qualification("passed", 0, 0, needed, first)  # let in by a researcher
     given = _gold_answers(session, annotator_id, run.id)[:first]
     settled = [(c, g) for c, g, at in given if settled_before is None or aware(at) < settled_before]
@@ -250,16 +256,18 @@ def let_in(session: Session, run_id: str, name: str, now: datetime) -> dict:
     return {"name": name, "run_id": run_id, "qualification": "passed"}
 
 
-def live_serve(session: Session, annotator_id: int, now: datetime, exclude: tuple[str, ...]) -> Pair | None:
-    """A gold pair handed to me that I have not answered yet and whose serve has not run out."""
-    row = session.exec(
+def live_serve_id(annotator_id, now, exclude):
+    """SQL (a scalar subquery): the gold pair handed to me that I have not answered yet and whose serve
+    has not run out, the oldest such serve first; NULL if none. Arguments are values or bind parameters
+    (``app.store.assign`` builds its query once)."""
+    return (
         select(GoldServe.pair_id)
         .where(GoldServe.annotator_id == annotator_id, GoldServe.until >= now, GoldServe.pair_id.not_in(exclude),
                ~_answered_by(annotator_id, GoldServe.pair_id))
         .order_by(GoldServe.shown_at, GoldServe.id)
         .limit(1)
-    ).scalar_one_or_none()  # fmt: skip
-    return session.get(Pair, row) if row is not None else None
+        .scalar_subquery()
+    )  # fmt: skip
 
 
 def _answered_by(annotator_id: int, pair_id_column):
@@ -307,8 +315,10 @@ def serve_of(session: Session, pair_id: str, annotator_id: int) -> GoldServe | N
 def gold_copy_answered(annotator_id: int):
     """SQL: I answered the gold copy of this (ordinary) pair, so I should not be shown it again. An
     uncorrelated subquery (the originals of my gold answers, a short list), evaluated once per query."""
-    mine = select(_COPY.gold_of).join(Label, Label.pair_id == _COPY.id).where(
-        Label.annotator_id == annotator_id, _COPY.gold_of.is_not(None)
+    # Walks the gold copies (a few hundred at most, by their index) rather than my answers (which grow).
+    mine = select(_COPY.gold_of).where(
+        _COPY.gold_of.is_not(None),
+        exists().where(Label.pair_id == _COPY.id, Label.annotator_id == annotator_id).correlate(_COPY),
     )
     return Pair.id.in_(mine)
 

@@ -91,6 +91,11 @@ class LoginFailure(SQLModel, table=True):
     at: datetime = Field(default_factory=utcnow, index=True)
 
 
+# The partial indexes' conditions, as the queries write them.
+_OPEN = text("labels_count < labels_wanted")
+_COPY = text("gold_of IS NOT NULL")
+
+
 class Pair(SQLModel, table=True):
     """Two segments to compare, their clips once rendered, and who is labeling them now."""
 
@@ -99,6 +104,13 @@ class Pair(SQLModel, table=True):
         Index("ix_pairs_queue", "render_status", "created_at", "id"),  # walk the queue in order, stop early
         Index("ix_pairs_reserved", "reserved_by", "reserved_until"),  # "my live reservation" lookups
         Index("ix_pairs_gold", "run_id", "gold_answer"),  # a run's gold pairs among its many others
+        # Only pairs still wanting labels: the queue's walk and "has this run work" skip the answered
+        # ones instead of stepping over each of them on every request (that walk grew with every label).
+        # Covering the queue's pick, so SQLite's planner (no statistics) prefers it to ix_pairs_queue.
+        Index("ix_pairs_open", "render_status", "created_at", "id", "run_id", "reserved_by", "reserved_until",
+              "labels_count", "labels_wanted", sqlite_where=_OPEN, postgresql_where=_OPEN),
+        Index("ix_pairs_open_run", "run_id", sqlite_where=_OPEN, postgresql_where=_OPEN),
+        Index("ix_pairs_gold_copies", "gold_of", "id", sqlite_where=_COPY, postgresql_where=_COPY),  # a few hundred
     )
 
     id: str = Field(primary_key=True)  # the pair_id of the JSONL contract

@@ -8,12 +8,13 @@ with ``FOR UPDATE SKIP LOCKED``.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import hmac
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import and_, exists, func, or_, select, true, update
+from sqlalchemy import and_, bindparam, exists, func, or_, select, true, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import aliased
 from sqlmodel import Session
@@ -43,6 +44,53 @@ def _not_labeled_by(annotator_id: int):
     return ~exists().where(and_(Label.pair_id == Pair.id, Label.annotator_id == annotator_id))
 
 
+#: The hot path's statements are built once, with these parameters (building SQL costs more CPU than
+#: running it: ~0.5 ms per subquery); SQLAlchemy then compiles each once too.
+ME = bindparam("me")
+NOW = bindparam("now", type_=Pair.__table__.c.reserved_until.type)
+UNTIL = bindparam("until", type_=Pair.__table__.c.reserved_until.type)
+EXCLUDE = bindparam("exclude", expanding=True)
+RUNS = bindparam("runs", expanding=True)
+
+
+@functools.cache
+def _claim_statements(postgres: bool, with_runs: bool):
+    """``(held, wanted, take_first, take)``: my live reservation, the first free pair, "reserve the first
+    free pair" in one statement, and "reserve this pair" (``take(pair_id)``), for one dialect and filter."""
+    in_runs = Pair.run_id.in_(RUNS) if with_runs else true()
+    held = (
+        select(Pair)
+        .where(Pair.reserved_by == ME, Pair.reserved_until >= NOW, Pair.id.not_in(EXCLUDE), in_runs)
+        .order_by(Pair.shown_at, Pair.id)
+        .limit(1)
+    )
+    wanted = (
+        select(Pair.id)
+        .where(
+            Pair.render_status == "ready",
+            Pair.labels_count < Pair.labels_wanted,
+            _free(NOW),
+            _not_labeled_by(ME),
+            ~gold_copy_answered(ME),  # not seen already, as a gold pair
+            Pair.id.not_in(EXCLUDE),
+            in_runs,
+        )
+        .order_by(Pair.created_at, Pair.id)
+        .limit(1)
+    )
+    if postgres:  # lock just this row; concurrent claimers skip to the next one
+        wanted = wanted.with_for_update(skip_locked=True)
+
+    def take(pair_id):
+        return (
+            update(Pair)
+            .where(Pair.id == pair_id, Pair.labels_count < Pair.labels_wanted, _free(NOW))
+            .values(reserved_by=ME, reserved_until=UNTIL, shown_at=NOW)
+        )
+
+    return held, wanted, take(wanted.correlate(None).scalar_subquery()).returning(Pair), take(bindparam("pair_id"))
+
+
 def claim_next(
     session: Session,
     annotator_id: int,
@@ -50,48 +98,32 @@ def claim_next(
     lease_s: int,
     exclude: tuple[str, ...] = (),
     runs: tuple[str, ...] | None = None,
+    mine: bool = True,
 ) -> Pair | None:
     """Reserve a ready pair for ``annotator_id`` for ``lease_s`` seconds; my live reservation first.
-    ``runs``: only pairs of these runs (``app.store.assign`` passes the runs I am qualified for)."""
-    in_runs = Pair.run_id.in_(runs) if runs is not None else true()
-    mine = session.exec(
-        select(Pair)
-        .where(Pair.reserved_by == annotator_id, Pair.reserved_until >= now, Pair.id.not_in(exclude), in_runs)
-        .order_by(Pair.shown_at, Pair.id)
-        .limit(1)
-    ).first()
-    if mine is not None:
-        return mine[0]
+    ``runs``: only pairs of these runs (``app.store.assign`` passes the runs I am qualified for);
+    ``mine=False``: the caller knows I hold no live reservation (it asked in the same transaction)."""
     postgres = session.get_bind().dialect.name == "postgresql"
-    until = now + timedelta(seconds=lease_s)
-    tried: list[str] = []
-    unseen = ~gold_copy_answered(annotator_id)  # once, not per candidate: building SQL costs CPU
+    held, wanted, take_first, take = _claim_statements(postgres, runs is not None)
+    params = {"me": annotator_id, "now": now, "until": now + timedelta(seconds=lease_s), "exclude": list(exclude)}
+    if runs is not None:
+        params["runs"] = list(runs)
+    if mine and (row := session.exec(held, params=params).first()) is not None:
+        return row[0]
+    # One statement in the common case: pick the first free pair and reserve it, read back by RETURNING.
+    # The pick runs inside the UPDATE, in this write transaction (SQLite: BEGIN IMMEDIATE, nobody else
+    # writes; PostgreSQL: the row is locked by the pick), so its conditions still hold when the UPDATE runs.
+    first = session.scalars(take_first, params, execution_options={"synchronize_session": False}).first()
+    if first is not None:
+        return first
+    tried: list[str] = []  # nothing taken: the queue is empty for me, or (PostgreSQL) a race; look one by one
     for _ in range(CANDIDATES):
-        wanted = (
-            select(Pair.id)
-            .where(
-                Pair.render_status == "ready",
-                Pair.labels_count < Pair.labels_wanted,
-                _free(now),
-                _not_labeled_by(annotator_id),
-                unseen,  # not seen already, as a gold pair
-                Pair.id.not_in(tuple(exclude) + tuple(tried)),
-                in_runs,
-            )
-            .order_by(Pair.created_at, Pair.id)
-            .limit(1)
-        )
-        if postgres:  # lock just this row; concurrent claimers skip to the next one
-            wanted = wanted.with_for_update(skip_locked=True)
-        pair_id = session.exec(wanted).scalar_one_or_none()
+        pair_id = session.exec(wanted, params={**params, "exclude": [*exclude, *tried]}).scalar_one_or_none()
         if pair_id is None:
             return None
-        won = session.exec(
-            update(Pair)
-            .where(Pair.id == pair_id, Pair.labels_count < Pair.labels_wanted, _free(now))
-            .values(reserved_by=annotator_id, reserved_until=until, shown_at=now)
-        ).rowcount
-        if won == 1:
+        took = session.exec(take, params={**params, "pair_id": pair_id},
+                            execution_options={"synchronize_session": False})  # fmt: skip
+        if took.rowcount == 1:
             session.flush()
             return session.get(Pair, pair_id, populate_existing=True)
         tried.append(pair_id)
@@ -109,6 +141,17 @@ def shown_swapped(seed: str, annotator_id: int, pair_id: str) -> bool:
 SWAP_CHOICE = {"left": "right", "right": "left", "equal": "equal", "skip": "skip"}
 
 
+#: An answer on an ordinary ready pair I hold, in time, with a label still wanted, my account not paused.
+_ANSWER = (
+    update(Pair)
+    .where(Pair.id == bindparam("pair_id"), Pair.labels_count < Pair.labels_wanted, Pair.reserved_by == ME,
+           Pair.reserved_until >= NOW, Pair.render_status == "ready", Pair.gold_answer.is_(None),
+           ~exists().where(Annotator.id == ME, Annotator.excluded == true()))
+    .values(labels_count=Pair.labels_count + 1, reserved_by=None, reserved_until=None)
+    .returning(Pair.shown_at)
+)  # fmt: skip
+
+
 def submit_label(
     session: Session,
     pair_id: str,
@@ -124,6 +167,13 @@ def submit_label(
     learner's order here, once (RELIABILITY 29), and the label records ``swapped``."""
     if choice not in CHOICES:
         raise QueueError(400, f"choice must be one of {', '.join(CHOICES)}")
+    # The common case in one statement: an ordinary ready pair I hold, in time, with a label still wanted,
+    # and my account not paused. Anything else is told apart below, where nothing has been written yet.
+    shown_at = session.execute(_ANSWER, {"pair_id": pair_id, "me": annotator_id, "now": now},
+                               execution_options={"synchronize_session": False}).first()  # fmt: skip
+    if shown_at is not None:
+        server_ms = max(0, int((now - aware(shown_at[0])).total_seconds() * 1000)) if shown_at[0] else None
+        return _insert_label(session, pair_id, annotator_id, choice, now, _clamp_ms(server_ms, client_ms), swapped)
     pair = session.get(Pair, pair_id)
     if pair is None:
         raise QueueError(404, "unknown pair")
@@ -156,6 +206,11 @@ def submit_label(
         if pair.labels_count >= pair.labels_wanted:
             raise QueueError(409, "pair already has all its labels")
         raise QueueError(409, "this pair is not reserved for you: ask for the next pair")
+    return _insert_label(session, pair_id, annotator_id, choice, now, response_ms, swapped)
+
+
+def _insert_label(session: Session, pair_id: str, annotator_id: int, choice: str, now: datetime,
+                  response_ms: int | None, swapped: bool) -> Label:  # fmt: skip
     label = Label(
         pair_id=pair_id,
         annotator_id=annotator_id,

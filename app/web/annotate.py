@@ -58,13 +58,18 @@ def _held(session, pair: Pair | None, annotator_id: int) -> tuple[Pair | None, o
     return pair, serve.until if serve is not None else None
 
 
-def _next_held(session, annotator_id: int, *args) -> tuple[Pair | None, object]:
-    return _held(session, assign.next_pair(session, annotator_id, *args), annotator_id)
+def _next_held(session, annotator_id: int, *args) -> tuple[Pair | None, object, dict]:
+    """The next pair, until when it is mine and its task, read in the transaction that handed it out (the
+    run was loaded there already: no statement more)."""
+    pair, run = assign.next_pair(session, annotator_id, *args)
+    pair, until = _held(session, pair, annotator_id)
+    return pair, until, _task(pair, run) if pair is not None else {}
 
 
-def _undo_held(session, pair_id: str, annotator_id: int, *args) -> tuple[Pair | None, object]:
+def _undo_held(session, pair_id: str, annotator_id: int, *args) -> tuple[Pair | None, object, dict]:
     queries.undo_label(session, pair_id, annotator_id, *args)
-    return _held(session, session.get(Pair, pair_id, populate_existing=True), annotator_id)
+    pair, until = _held(session, session.get(Pair, pair_id, populate_existing=True), annotator_id)
+    return pair, until, _task(pair, session.get(Run, pair.run_id))
 
 
 @bp.get("/")
@@ -79,15 +84,15 @@ def next_pair():
     """Reserve and describe the next pair for me (200), or 204 when the queue is empty."""
     s = _settings()
     exclude = tuple(x for x in request.args.get("exclude", "").split(",") if x)[:8]
-    pair, until = db.write(_next_held, _me(), s.clock(), s.lease_seconds, exclude, s.secret_key, s.undo_seconds)
+    pair, until, task = db.write(_next_held, _me(), s.clock(), s.lease_seconds, exclude, s.secret_key,
+                                 s.undo_seconds)  # fmt: skip
     if pair is None:
         return "", 204
-    return jsonify({**pair_public(pair, s.clip_fps, until), **_task(pair)})
+    return jsonify({**pair_public(pair, s.clip_fps, until), **task})
 
 
-def _task(pair: Pair) -> dict:
+def _task(pair: Pair, run: Run | None) -> dict:
     """The env, its instruction and whether answers wait for both clips: what the page needs besides clips."""
-    run = db.session().get(Run, pair.run_id)
     return {"env": pair.env, "instruction": instruction_of(run, pair.env),
             "watch_first": run is None or run.watch_first is not False}  # fmt: skip
 
@@ -131,10 +136,10 @@ def undo(pair_id: str):
     """Take back my last answer on this pair within the undo window; the pair is mine again."""
     s = _settings()
     try:
-        pair, until = db.write(_undo_held, pair_id, _me(), s.clock(), s.undo_seconds, s.lease_seconds)
+        pair, until, task = db.write(_undo_held, pair_id, _me(), s.clock(), s.undo_seconds, s.lease_seconds)
     except queries.QueueError as exc:
         abort(exc.status, exc.message)
-    return jsonify({**pair_public(pair, s.clip_fps, until), **_task(pair)})  # the task line stays
+    return jsonify({**pair_public(pair, s.clip_fps, until), **task})  # the task line stays
 
 
 @bp.post("/api/pairs/release")
