@@ -6,15 +6,18 @@ Nothing connects at import time; ``create_app`` calls ``init_app``. The engine h
 
 from __future__ import annotations
 
+import random
+import time
 from collections.abc import Callable
 from typing import TypeVar
 
 from flask import Flask, current_app, g
 from sqlalchemy import Engine
+from sqlalchemy.exc import DBAPIError
 from sqlmodel import Session
 
 # make_engine / transact re-exported: code holding ``db`` (views, CLI, tests) reaches them as ``db.x``.
-from app.store.engine import make_engine, transact  # noqa: F401
+from app.store.engine import LOCK_RETRIES, WRITE_OPTION, is_locked, make_engine, transact  # noqa: F401
 from app.store.migrations import migrate
 
 T = TypeVar("T")
@@ -40,12 +43,57 @@ def session() -> Session:
     return g.db_session
 
 
+def writes(view: Callable[..., T]) -> Callable[..., T]:
+    """Mark a view whose one ``write`` should share the request's transaction: the login guard then opens
+    the request's session as that write (``begin_write``), so its account read and the view's write cost
+    one connection and one transaction, not two (the label path's hot views)."""
+    view.preflab_writes = True  # type: ignore[attr-defined]
+    return view
+
+
+def begin_write() -> None:
+    """Open the request's session as a write transaction now (``BEGIN IMMEDIATE`` on SQLite), for the
+    next ``write`` to run in and commit; retried like ``transact`` when SQLite stays locked."""
+    if "db_session" in g:
+        return
+    for attempt in range(LOCK_RETRIES):
+        s = Session(engine(), expire_on_commit=False)
+        try:
+            s.connection(execution_options={WRITE_OPTION: True})
+        except DBAPIError as exc:
+            s.close()
+            if exc.connection_invalidated and attempt == 0:
+                continue
+            if not is_locked(exc) or attempt == LOCK_RETRIES - 1:
+                raise
+            time.sleep(0.05 * (2**attempt) * (1 + random.random()))
+            continue
+        g.db_session, g.db_write_open = s, True
+        return
+
+
 def write(fn: Callable[..., T], *args, **kwargs) -> T:
-    """Run a domain function in its own short write transaction on the current app's engine."""
+    """Run a domain function in a short write transaction on the current app's engine, committed before
+    it returns: the request's own (``begin_write``) the first time, else a transaction of its own."""
+    if g.pop("db_write_open", False):
+        s = g.db_session
+        try:
+            out = fn(s, *args, **kwargs)
+            s.commit()
+            return out
+        except DBAPIError as exc:
+            s.rollback()
+            if exc.connection_invalidated or is_locked(exc):  # as ``transact`` would: once more, on its own
+                return transact(engine(), fn, *args, **kwargs)
+            raise
+        except BaseException:
+            s.rollback()
+            raise
     return transact(engine(), fn, *args, **kwargs)
 
 
 def _close_session(_exc: BaseException | None = None) -> None:
+    g.pop("db_write_open", None)
     s = g.pop("db_session", None)
     if s is not None:
         s.close()

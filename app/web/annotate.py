@@ -80,6 +80,7 @@ def page():
 
 
 @bp.get("/api/pairs/next")
+@db.writes
 def next_pair():
     """Reserve and describe the next pair for me (200), or 204 when the queue is empty."""
     s = _settings()
@@ -113,6 +114,7 @@ def why_empty():
 
 
 @bp.post("/api/pairs/<pair_id>/label")
+@db.writes
 def label(pair_id: str):
     """Store my answer: 201 once committed; 400 bad choice, 404 unknown pair, 409 repeat/reserved."""
     s = _settings()
@@ -132,6 +134,7 @@ def label(pair_id: str):
 
 
 @bp.post("/api/pairs/<pair_id>/undo")
+@db.writes
 def undo(pair_id: str):
     """Take back my last answer on this pair within the undo window; the pair is mine again."""
     s = _settings()

@@ -10,9 +10,10 @@ from sqlalchemy import event
 
 from tests.app.conftest import engine_of
 
-#: Ceilings per request today (the guard's read is its own transaction: BEGIN + its account row).
-NEXT_STATEMENTS = 5
-LABEL_STATEMENTS = 5
+#: Per request: BEGIN IMMEDIATE, the account (the login guard, in the same transaction), then next's one
+#: query and one UPDATE, or label's UPDATE and INSERT. The issue's aim: at most 8 per answered pair.
+NEXT_STATEMENTS = 4
+LABEL_STATEMENTS = 4
 
 
 def _counted(app):
@@ -21,7 +22,7 @@ def _counted(app):
     return seen
 
 
-def test_an_answered_pair_costs_at_most_ten_statements(app, client_as, add_pairs, send, rows, clock):
+def test_an_answered_pair_costs_at_most_eight_statements(app, client_as, add_pairs, send, rows, clock):
     c = client_as()
     ids = add_pairs(6)
     c.get("/api/pairs/next")  # the first request warms what is loaded once (the page's own reads)
@@ -37,9 +38,12 @@ def test_an_answered_pair_costs_at_most_ten_statements(app, client_as, add_pairs
         k = len(seen)
         assert send(c, f"/api/pairs/{pid}/label", {"choice": "right"}).status_code == 201
         per_label.append(len(seen) - k)
+    in_requests = list(seen)
     assert rows() == 6
     assert max(per_next) <= NEXT_STATEMENTS, (per_next, seen[-12:])
     assert max(per_label) <= LABEL_STATEMENTS, (per_label, seen[-12:])
+    begins = [x for x in in_requests if x.strip().upper().startswith("BEGIN")]
+    assert len(begins) == 2 * len(ids[1:]) and set(begins) == {"BEGIN IMMEDIATE"}  # one transaction a request
     assert any(s.lstrip().upper().startswith("UPDATE PAIRS") and "RETURNING" in s.upper() for s in seen)
 
 
