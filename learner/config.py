@@ -227,6 +227,11 @@ class LoopConfig:
     """Under a person: post the next session as soon as fewer than ``ask_early_below`` queries wait for a
     first answer, instead of at the next ``feedback_every`` point, so annotators are not left waiting
     (the app turns it on for human runs). Scripted teachers answer at once and are never asked early."""
+    first_ask_step: int = 0
+    """Under a person: post the first session at this env step (at least one segment per query of it in the
+    buffer), from the steps stored so far, instead of at the end of pre-training (0: there, the paper's
+    schedule). Its answers are fitted when pre-training ends, so pre-training runs as long as ever and
+    people are not kept waiting through it (the app sets it for human runs, issue 29)."""
     ask_early_below: int = 3
     """Queries still unanswered when the next session is posted early (at most ``queries_per_session``):
     render lead for the next pairs."""

@@ -130,6 +130,15 @@ class Learner:
         return lc.seed_steps + (lc.unsup_steps if self.uses_feedback else 0)
 
     @property
+    def first_ask(self) -> int:
+        """The env step of the first session: ``first_ask_step`` once the buffer holds a segment per query
+        of it (two per pair, end to end), else the end of pre-training."""
+        lc = self.cfg.loop
+        if not lc.first_ask_step:
+            return self.learning_starts
+        return min(self.learning_starts, max(lc.first_ask_step, 2 * lc.queries_per_session * lc.segment_length))
+
+    @property
     def outstanding(self) -> int:
         """Queries asked but not answered yet."""
         return len(self.pending)
@@ -142,6 +151,8 @@ class Learner:
         if not self.uses_feedback or self.labels_asked >= lc.budget:
             return None
         s = self.step_count
+        if self.sessions == 0 and self.first_ask < self.learning_starts:
+            return max(s, self.first_ask)
         if s <= self.learning_starts:
             return self.learning_starts
         if lc.ask_early and self.sessions:
@@ -261,7 +272,10 @@ class Learner:
         lc = self.cfg.loop
         s = self.step_count
         at_session = s >= self.learning_starts and (s - self.learning_starts) % lc.feedback_every == 0
-        if self.labels_asked < lc.budget and ((at_session and not self.pending) or queue_running_dry(self, s)):
+        pretraining = s < self.learning_starts
+        early_first = pretraining and self.sessions == 0 and s >= self.first_ask
+        asked_for = (at_session and not self.pending) or (not pretraining and queue_running_dry(self, s))
+        if self.labels_asked < lc.budget and (early_first or asked_for):
             self.ask()
             self.sink.write({"event": "waiting", "env_step": s, "outstanding": self.outstanding})
         if self.labeled is not None and (at_session or s % lc.poll_every == 0):
@@ -272,7 +286,8 @@ class Learner:
         # Refit once a session is fully answered (or a session's worth of answers is in, when sessions
         # overlap because they were asked early), or at a session point with some answers waiting.
         full = not self.pending or self.unfitted >= lc.queries_per_session
-        due = bool(self.unfitted and self.labeled is not None and (full or at_session))
+        # answers to a session asked during pre-training wait for its end (pre-training keeps its length)
+        due = bool(self.unfitted and self.labeled is not None and (full or at_session)) and not pretraining
         first = self.fits == 0
         if lc.fit_in_background:
             info = self._start_or_finish_background_fit(due)

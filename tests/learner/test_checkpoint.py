@@ -178,6 +178,31 @@ def test_ask_early_posts_the_next_session_when_the_queue_runs_dry():
     assert early_next[400] is None  # budget spent
 
 
+def test_first_ask_step_poses_the_first_session_during_pretraining_and_fits_it_after():
+    """Issue 29: people get pairs after the random steps; pre-training still runs its full length."""
+    sink = ListSink()
+    cfg = tiny("poll_every=10", "steps=400", "ask_early=true", "first_ask_step=100", "segment_length=5")
+    learner = Learner(cfg, teacher=PersonTeacher(delay=2), sink=sink)
+    asks = {}
+    while learner.step_count < 400:
+        asks[learner.step_count] = (learner.next_ask_step, learner.sessions, learner.fits)
+        learner.step()
+    waiting = [r["env_step"] for r in sink.records if r["event"] == "waiting"]
+    fits = [r["env_step"] for r in sink.records if r["event"] == "feedback"]
+    assert asks[50] == (100, 0, 0)  # what the page is told while the random steps run
+    assert waiting[0] == 100 and asks[101][1] == 1  # the first session, from the first 100 steps
+    # answered two polls later (step ~120), but pre-training (to step 200) runs on: one session, no fit
+    assert asks[199] == (200, 1, 0)
+    assert fits[0] == 200 and learner.fits >= 2
+    assert learner.buffer.size == 400
+
+
+def test_first_ask_step_waits_for_a_segment_per_query():
+    cfg = tiny("ask_early=true", "first_ask_step=20", "segment_length=5")  # 10 queries x 2 x 5 steps
+    assert Learner(cfg, teacher=PersonTeacher(delay=2), sink=ListSink()).first_ask == 100
+    assert Learner(tiny(), teacher=PersonTeacher(delay=2), sink=ListSink()).first_ask == 200  # off: as before
+
+
 def test_ask_early_is_never_used_with_a_teacher_that_answers_itself():
     sink = ListSink()
     learner = Learner(tiny("ask_early=true"), sink=sink)  # the scripted oracle, answered at submit

@@ -117,6 +117,7 @@ def test_run_config_reads_presets_sets_and_budget(engine):
     assert (cfg.loop.env, cfg.loop.method, cfg.loop.unsup_steps) == ("cartpole_swingup", "pebble", 123)
     assert (cfg.loop.feedback_every, cfg.loop.budget) == (77, 4)
     assert cfg.loop.ask_early and cfg.loop.fit_in_background  # a human run: people should not wait
+    assert cfg.loop.first_ask_step == cfg.loop.seed_steps == 1000  # first pairs from the random steps
     add_run(engine, "r2", config={"set": ["ask_early=false"]})
     assert not run_config(run_of(engine, "r2")).loop.ask_early  # the config has the last word
 
