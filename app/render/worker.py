@@ -26,7 +26,7 @@ from app.config import utcnow
 from app.store.clips import clips_in_database
 from app.store.clips import store as store_clips
 from app.store.engine import database_clock, make_engine, transact
-from app.store.models import Pair
+from app.store.models import Pair, Run
 from app.store.payload import decode_payload
 
 CANDIDATES = 8
@@ -53,9 +53,16 @@ class WorkerConfig:
     """Written to ``render_worker`` so a lease says who holds it."""
 
 
+def _running_runs():
+    # Only running runs' pairs are served (app.store.assign): a stopped run's pairs neither fill the
+    # render-ahead budget nor go before a running run's, or a run started after another was stopped
+    # would wait for pairs nobody can be given.
+    return Pair.run_id.in_(select(Run.id).where(Run.status == "running"))
+
+
 def _claimable(now: datetime, max_attempts: int):
     expired = and_(Pair.render_status == "rendering", Pair.render_lease_until < now)
-    return and_(or_(Pair.render_status == "pending", expired), Pair.render_attempts < max_attempts)
+    return and_(or_(Pair.render_status == "pending", expired), Pair.render_attempts < max_attempts, _running_runs())
 
 
 def claim_pair(
@@ -105,12 +112,12 @@ def fail_exhausted(session: Session, now: datetime, max_attempts: int) -> int:
 
 
 def ready_backlog(session: Session, now: datetime) -> int:
-    """Ready pairs that still want labels and that no annotator holds right now."""
+    """Ready pairs of running runs that still want labels and that no annotator holds right now."""
     free = or_(Pair.reserved_by.is_(None), Pair.reserved_until < now)
     return session.exec(
         select(func.count())
         .select_from(Pair)
-        .where(Pair.render_status == "ready", Pair.labels_count < Pair.labels_wanted, free)
+        .where(Pair.render_status == "ready", Pair.labels_count < Pair.labels_wanted, free, _running_runs())
     ).scalar_one()
 
 

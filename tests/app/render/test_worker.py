@@ -146,6 +146,28 @@ def test_render_ahead_waits_while_enough_pairs_are_ready(db):
     assert transact(engine, next_claim, cfg, NOW) == "todo"
 
 
+def test_a_stopped_runs_pairs_neither_fill_the_budget_nor_go_first(db):
+    """Issue 29: stop a run with ready pairs, start another: its pairs are rendered at once."""
+    _, engine = db
+    add_pairs(engine, 3, render_status="ready")  # run1's, ready, nobody holds them
+    add_pairs_of = [("old-pending", "run1", 0), ("new-1", "run2", 20), ("new-2", "run2", 21)]
+    with Session(engine) as s:
+        s.add(Run(id="run2", env="walker_walk", method="pebble", status="running"))
+        s.flush()
+        for pid, run, t in add_pairs_of:
+            s.add(Pair(id=pid, run_id=run, env="walker_walk", segment_length=50, payload=b"",
+                       created_at=NOW + timedelta(seconds=t)))  # fmt: skip
+        s.commit()
+    cfg = WorkerConfig(render_ahead=2, worker_id="w")
+    assert transact(engine, next_claim, cfg, NOW) is None  # run1 running: its 3 ready pairs meet K
+    with Session(engine) as s:
+        s.get(Run, "run1").status = "stopped"
+        s.commit()
+    assert transact(engine, next_claim, cfg, NOW) == "new-1"  # not run1's older pending pair
+    assert transact(engine, next_claim, cfg, NOW) == "new-2"
+    assert transact(engine, next_claim, cfg, NOW) is None  # nothing of the stopped run is rendered
+
+
 def test_bad_payload_fails_after_max_attempts(db, tmp_path):
     url, engine = db
     add_pairs(engine, 1, payload=b"not an npz")
