@@ -15,7 +15,7 @@ from collections import Counter, defaultdict
 from collections.abc import Iterable
 from itertools import combinations
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlmodel import Session
 
 from app.store.models import Annotator, Label, Pair
@@ -99,3 +99,13 @@ def label_rows(s: Session, run_id: str | None = None) -> list[tuple]:
     if run_id:
         stmt = stmt.where(Pair.run_id == run_id)
     return [(p, name or "oracle", src, ch, sw, ms) for p, name, src, ch, sw, ms in s.exec(stmt)]
+
+
+def answers_per_annotator(s: Session, run_id: str | None = None) -> dict[str, int]:
+    """Name -> every answer the person gave (of one run, if given): gold pairs, skips and set-aside labels
+    included, as the page's "Today", the export and the dashboard all count them (one definition)."""
+    stmt = (select(Annotator.name, func.count(Label.id)).join(Label, Label.annotator_id == Annotator.id)
+            .join(Pair, Pair.id == Label.pair_id).group_by(Annotator.name))  # fmt: skip
+    if run_id:
+        stmt = stmt.where(Pair.run_id == run_id)
+    return dict(s.exec(stmt).all())

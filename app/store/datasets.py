@@ -67,12 +67,13 @@ def _segment(arrays: dict[str, np.ndarray], side: str) -> dict:
 
 
 def export_records(s: Session, run_id: str | None = None, source: str | None = None) -> Iterator[dict]:
-    """One contract record per label, in a fixed order."""
+    """One contract record per label, in the order the labels were given (time, then insertion): a
+    reader replays the session as it happened; an import keeps that order."""
     stmt = (
         select(Pair, Label, Annotator.name)
         .join(Label, Label.pair_id == Pair.id)
         .outerjoin(Annotator, Annotator.id == Label.annotator_id)
-        .order_by(Pair.id, Label.source, Annotator.name, Label.id)
+        .order_by(Label.created_at, Label.id)
     )
     if run_id:
         stmt = stmt.where(Pair.run_id == run_id)
@@ -80,7 +81,7 @@ def export_records(s: Session, run_id: str | None = None, source: str | None = N
         stmt = stmt.where(Label.source == source)
     cache: tuple[str, dict] | None = None
     for pair, label, name in s.exec(stmt.execution_options(yield_per=200)):
-        if cache is None or cache[0] != pair.id:
+        if cache is None or cache[0] != pair.id:  # a pair's labels often come in a row (k > 1, oracle audits)
             arrays = decode_payload(pair.payload)
             cache = (pair.id, {"left": _segment(arrays, "left"), "right": _segment(arrays, "right")})
         rec = {

@@ -378,6 +378,9 @@ def progress(session: Session, annotator_id: int, now: datetime) -> Progress:
         .where(Pair.render_status == "ready", Pair.run_id.in_(running), or_(ordinary, unanswered_gold(annotator_id)))
         .limit(QUEUE_LEFT_CAP + 1)  # the per-row checks stop here: a count of 50k pairs took 55 ms
     )
+    me = session.get(Annotator, annotator_id)
+    if me is None or me.excluded:  # paused by the researcher: nothing is left for me (assign hands out none)
+        return Progress(done_today=today, done_total=total, queue_left=0, queue_left_more=False)
     left = session.exec(select(func.count()).select_from(open_for_me.subquery())).scalar_one()
     return Progress(done_today=today, done_total=total, queue_left=min(left, QUEUE_LEFT_CAP),
                     queue_left_more=left > QUEUE_LEFT_CAP)  # fmt: skip

@@ -149,6 +149,11 @@ def run_agreement():
                                      "oracle_agreement": None, "oracle_checked": 0, "skip_rate": None,
                                      "left_rate": None, "median_response_ms": None})  # fmt: skip
         row.update({k: v for k, v in g.items() if k != "id"})
+    # "Labels" is every answer the person gave (as "Today" and the export count them); agreement and the
+    # rates above are over the preference answers on ordinary pairs only
+    for name, n in agreement.answers_per_annotator(sess, run_id).items():
+        if name in rows:
+            rows[name]["labels"] = n
     summary["annotators"] = [rows[n] for n in sorted(rows)]
     return jsonify(summary)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from datetime import timedelta
 from pathlib import Path
 
 import pytest
@@ -69,8 +70,22 @@ def test_export_carries_contract_and_is_deterministic(engine, labeled):
     assert len(rec["left"]["observations"]) == 8 and len(rec["left"]["observations"][0]) == 24
     assert rec["created_at"] == "2026-12-12T10:00:00Z" and rec["meta"] == {"query": "uniform"}
     assert text == export_text(engine)
-    assert [json.loads(x)["annotator"] for x in lines[:3]] == ["ann", "bob", "scripted(beta=inf)"]
+    # in the order given (the fixture's labels share one time: then in the order stored)
+    assert [json.loads(x)["annotator"] for x in lines] == ["bob", "ann"] * 3 + ["scripted(beta=inf)"]
     assert all(json.loads(x)["source"] == "human" for x in export_text(engine, source="human").splitlines())
+
+
+def test_export_is_in_the_order_labels_were_given(engine, add_pairs, make_user, clock):
+    ids = add_pairs(3)
+    make_user("ann")
+    with Session(engine) as s:
+        ann = s.exec(Annotator.__table__.select().where(Annotator.name == "ann")).first().id
+        for minutes, pid in ((5, ids[2]), (1, ids[1]), (9, ids[0])):  # answered last pair first
+            s.add(Label(pair_id=pid, annotator_id=ann, choice="left", created_at=clock.now + timedelta(minutes=minutes)))
+        s.commit()
+    lines = [json.loads(x) for x in export_text(engine).splitlines()]
+    assert [x["pair_id"] for x in lines] == [ids[1], ids[2], ids[0]]
+    assert [x["created_at"] for x in lines] == sorted(x["created_at"] for x in lines)
 
 
 def test_round_trip_export_import_export(engine, labeled, tmp_path):

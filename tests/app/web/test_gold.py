@@ -83,8 +83,10 @@ def test_new_annotators_see_gold_first_and_count_only_once_they_pass(app, client
     table = {r["annotator"]: r for r in client_as("researcher").get("/api/agreement?run=run1").json["annotators"]}
     assert (table["good"]["gold_accuracy"], table["good"]["qualification"]) == (0.8, "passed")
     assert (table["bad"]["gold_accuracy"], table["bad"]["qualification"]) == (0.0, "failed")
-    assert table["good"]["labels"] == 1  # gold answers are not in the agreement counts
-    assert table["bad"]["labels"] == 0 and table["bad"]["peer_agreement"] is None  # a full row, nulls where none
+    # "Labels" is every answer, as the person's "Today" and the export count them (5 checks + 1; 2 checks);
+    # agreement is over ordinary pairs only
+    assert table["good"]["labels"] == 6 and table["bad"]["labels"] == 2
+    assert table["bad"]["peer_agreement"] is None  # a full row, nulls where none
 
 
 def test_a_run_with_too_few_judgeable_pairs_holds_nobody_to_checks(app, client_as, add_pairs, clock):
