@@ -296,11 +296,18 @@ async function loadHistory() {
     head.textContent = `${when}: you chose ${NAMES[a.choice]}` + (a.response_ms === null ? "" : ` after ${(a.response_ms / 1000).toFixed(1)} s`);
     const clips = document.createElement("div");
     clips.className = "history-clips";
-    for (const [url, webm, name] of [[a.left_url, a.left_webm_url, "Left"], [a.right_url, a.right_webm_url, "Right"]]) {
-      const v = makeVideo(url, webm, `${name} clip of your answer at ${when}`);
+    for (const [url, webm, name, side] of [[a.left_url, a.left_webm_url, "Left", "left"],
+      [a.right_url, a.right_webm_url, "Right", "right"]]) {
+      // "#t=0.1": the browser shows that frame, not a black box, until the clip is played
+      const v = makeVideo(url && `${url}#t=0.1`, webm && `${webm}#t=0.1`, `${name} clip of your answer at ${when}`);
       v.controls = true;
-      v.preload = "metadata";
-      clips.append(v);
+      const fig = document.createElement("figure");
+      const cap = document.createElement("figcaption");
+      const mine = a.choice === side;
+      cap.textContent = mine ? `${name} — your answer` : name;
+      fig.classList.toggle("chosen", mine);
+      fig.append(v, cap);
+      clips.append(fig);
     }
     li.append(head, clips);
     if (a.can_change) li.append(button(`Change this answer`, () => changeAnswer(a.pair_id)));

@@ -255,6 +255,12 @@ def test_keys_wait_for_watching_and_focused_controls_keep_their_keys(server, tmp
         page.wait_for_function("() => document.querySelectorAll('#history-list li').length === 2")
         items = page.inner_text("#history-list")
         assert "you chose Right" in items and "you chose Equal" in items and items.count("Change this answer") == 2
+        captions = page.eval_on_selector_all("#history-list figcaption", "cs => cs.map(c => c.textContent)")
+        assert captions == ["Left", "Right — your answer", "Left", "Right"]  # newest first; Equal marks neither
+        assert page.eval_on_selector_all("#history-list figure.chosen", "fs => fs.length") == 1
+        # thumbnails show a frame of the clip (not a black box): each has data at 0.1 s before being played
+        page.wait_for_function("() => [...document.querySelectorAll('#history-list video')].every("
+                               "v => v.readyState >= 2 && v.currentTime > 0.05 && v.paused)", timeout=10_000)
         page.click("#done")
         page.wait_for_selector("#summary:not([hidden])")
         assert page.inner_text("#summary-text").startswith("Today: 2 labels") and page.is_hidden("#answers")
