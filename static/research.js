@@ -182,6 +182,15 @@ function showAgreement(a) {
         refresh();
       }));
     }
+    if ((r.qualification === "failed" || r.qualification === "passed") && selected) {
+      td.append(button("Re-test", async () => {
+        const res = await api("POST", `/api/runs/${encodeURIComponent(selected)}/retest/${encodeURIComponent(r.annotator)}`);
+        $("run-status").textContent = res.status === 200
+          ? `${r.annotator} gets ${res.data.fresh_checks} fresh check pairs; only those decide now.`
+          : (res.data && res.data.error) || "Could not re-test them.";
+        refresh();
+      }));
+    }
     if (r.excluded !== undefined) {
       const action = r.excluded ? "include" : "exclude";
       td.append(button(r.excluded ? "Let in again" : "Exclude", async () => {

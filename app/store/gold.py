@@ -28,7 +28,7 @@ from sqlalchemy import and_, exists, func, or_, select
 from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
-from app.store.models import Annotator, GoldServe, Label, LetIn, Pair, Run
+from app.store.models import Annotator, GoldServe, Label, LetIn, Pair, Retest, Run
 from app.store.payload import decode_payload
 from learner.names import METAWORLD_ENVS
 
@@ -166,14 +166,29 @@ def ensure_gold(session: Session, run: Run, want: int, now: datetime, unseen_by:
     return have
 
 
+def _since_retest(annotator_id: int, run_id: str):
+    """SQL: the label was given at or after my last re-test on the run (true when there was none)."""
+    retest = select(Retest.at).where(Retest.run_id == run_id, Retest.annotator_id == annotator_id).scalar_subquery()
+    return or_(retest.is_(None), Label.created_at >= retest)
+
+
 def _gold_answers(session: Session, annotator_id: int, run_id: str):
-    """(label choice, gold answer, answered at) of my answers on the run's gold pairs, oldest first."""
+    """(label choice, gold answer, answered at, retested) of my answers on the run's gold pairs since my last
+    re-test there, oldest first (``retested``: whether I was re-tested, on every row; no rows: unknown)."""
+    retested = exists().where(Retest.run_id == run_id, Retest.annotator_id == annotator_id)
     return session.exec(
-        select(Label.choice, Pair.gold_answer, Label.created_at)
+        select(Label.choice, Pair.gold_answer, Label.created_at, retested)
         .join(Pair, Pair.id == Label.pair_id)
-        .where(Label.annotator_id == annotator_id, Pair.run_id == run_id, Pair.gold_answer.is_not(None))
+        .where(Label.annotator_id == annotator_id, Pair.run_id == run_id, Pair.gold_answer.is_not(None),
+               _since_retest(annotator_id, run_id))
         .order_by(Label.id)
-    ).all()
+    ).all()  # fmt: skip
+
+
+def _retested(session: Session, annotator_id: int, run_id: str) -> bool:
+    return session.exec(
+        select(Retest.id).where(Retest.run_id == run_id, Retest.annotator_id == annotator_id)
+    ).first() is not None
 
 
 def _unanswered_gold(annotator_id: int, run_id: str):
@@ -216,7 +231,7 @@ def qualification(session: Session, annotator_id: int, run: Run, settled_before:
     if let_in:
         return Qualification("passed", 0, 0, needed, first)  # let in by a researcher
     given = _gold_answers(session, annotator_id, run.id)[:first]
-    settled = [(c, g) for c, g, at in given if settled_before is None or aware(at) < settled_before]
+    settled = [(c, g) for c, g, at, _ in given if settled_before is None or aware(at) < settled_before]
     answered, right = len(settled), sum(choice == g for choice, g in settled)
     if right + (first - answered) < needed:
         return Qualification("failed", answered, right, needed, first)
@@ -229,6 +244,9 @@ def qualification(session: Session, annotator_id: int, run: Run, settled_before:
         return Qualification("qualifying", answered, right, needed, first)
     if len(given) > answered:  # the rest is decided once those answers can no longer be taken back
         return Qualification("pending", answered, right, needed, first)
+    if (given[0][3] if given else _retested(session, annotator_id, run.id)):
+        # re-tested after failing: no gold left for me means waiting for new checks, never unchecked labels
+        return Qualification("qualifying", answered, right, needed, first)
     if answered and right * first < needed * answered:
         return Qualification("failed", answered, right, needed, first)
     return Qualification("provisional", answered, right, needed, first)
@@ -239,7 +257,8 @@ def check_answers(session: Session, annotator_id: int, run: Run) -> list[tuple[P
     failed is shown (their answer and the expected one)."""
     rows = session.exec(
         select(Pair, Label).join(Label, Label.pair_id == Pair.id)
-        .where(Label.annotator_id == annotator_id, Pair.run_id == run.id, Pair.gold_answer.is_not(None))
+        .where(Label.annotator_id == annotator_id, Pair.run_id == run.id, Pair.gold_answer.is_not(None),
+               _since_retest(annotator_id, run.id))
         .order_by(Label.id).limit(max(0, run.gold_first))
     ).all()  # fmt: skip
     return [(pair, label) for pair, label in rows]
@@ -254,6 +273,35 @@ def let_in(session: Session, run_id: str, name: str, now: datetime) -> dict:
         session.add(LetIn(run_id=run_id, annotator_id=user.id, at=now))
         session.flush()
     return {"name": name, "run_id": run_id, "qualification": "passed"}
+
+
+def retest(session: Session, run_id: str, name: str, now: datetime) -> dict:
+    """Give the annotator ``name`` fresh checks on ``run_id``: their earlier check answers there no longer
+    decide (a let-in is taken back), and gold pairs they have not seen are promoted if too few are left;
+    LookupError if unknown. Returns their standing and how many unseen check pairs there are for them."""
+    user = session.exec(select(Annotator).where(Annotator.name == name)).scalar_one_or_none()
+    run = session.get(Run, run_id)
+    if user is None or run is None:
+        raise LookupError(f"no annotator {name!r} or no run {run_id!r}")
+    for row in session.exec(select(LetIn).where(LetIn.run_id == run_id, LetIn.annotator_id == user.id)).scalars():
+        session.delete(row)
+    mine = select(Retest).where(Retest.run_id == run_id, Retest.annotator_id == user.id)
+    row = session.exec(mine).scalar_one_or_none() or Retest(run_id=run_id, annotator_id=user.id)
+    row.at = now
+    session.add(row)
+    session.flush()
+    unseen = _unseen_gold(session, user.id, run_id)
+    if unseen < run.gold_first:  # promote clear pairs this person has not answered, now (no scan wait)
+        run.gold_scan_at = None
+        ensure_gold(session, run, gold_count(session, run_id) + run.gold_first - unseen, now, user.id)
+        unseen = _unseen_gold(session, user.id, run_id)
+    return {"name": name, "run_id": run_id, "qualification": qualification(session, user.id, run).status,
+            "fresh_checks": unseen}  # fmt: skip
+
+
+def _unseen_gold(session: Session, annotator_id: int, run_id: str) -> int:
+    unseen = select(func.count()).select_from(Pair).where(_unanswered_gold(annotator_id, run_id))
+    return session.exec(unseen).scalar_one()
 
 
 def live_serve_id(annotator_id, now, exclude):

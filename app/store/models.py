@@ -155,6 +155,19 @@ class LetIn(SQLModel, table=True):
     at: datetime = Field(default_factory=utcnow)
 
 
+class Retest(SQLModel, table=True):
+    """A researcher gave an annotator fresh checks on a run: only gold answers given after ``at`` decide
+    their qualification there (the earlier ones still count in their gold accuracy)."""
+
+    __tablename__ = "retests"
+    __table_args__ = (UniqueConstraint("run_id", "annotator_id", name="uq_retests_run_annotator"),)
+
+    id: int | None = Field(default=None, primary_key=True)
+    run_id: str = Field(foreign_key="runs.id")
+    annotator_id: int = Field(foreign_key="annotators.id")
+    at: datetime = Field(default_factory=utcnow)
+
+
 class GoldServe(SQLModel, table=True):
     """A gold pair handed to one annotator: gold pairs go to everyone, so they have no single holder."""
 

@@ -170,6 +170,16 @@ def exclude_annotator(name: str, action: str):
     return jsonify(result)
 
 
+@bp.post("/api/runs/<run_id>/retest/<name>")
+def retest(run_id: str, name: str):
+    """Give an annotator fresh check pairs on a run (after failing them, or to check again): only the
+    answers on those decide."""
+    try:
+        return jsonify(db.write(gold.retest, run_id, name, _settings().clock()))
+    except LookupError as exc:
+        abort(404, str(exc))
+
+
 @bp.post("/api/runs/<run_id>/let-in/<name>")
 def let_in(run_id: str, name: str):
     """Let an annotator who failed a run's checks label it (their later answers count)."""

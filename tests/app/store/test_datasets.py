@@ -81,7 +81,8 @@ def test_export_is_in_the_order_labels_were_given(engine, add_pairs, make_user, 
     with Session(engine) as s:
         ann = s.exec(Annotator.__table__.select().where(Annotator.name == "ann")).first().id
         for minutes, pid in ((5, ids[2]), (1, ids[1]), (9, ids[0])):  # answered last pair first
-            s.add(Label(pair_id=pid, annotator_id=ann, choice="left", created_at=clock.now + timedelta(minutes=minutes)))
+            at = clock.now + timedelta(minutes=minutes)
+            s.add(Label(pair_id=pid, annotator_id=ann, choice="left", created_at=at))
         s.commit()
     lines = [json.loads(x) for x in export_text(engine).splitlines()]
     assert [x["pair_id"] for x in lines] == [ids[1], ids[2], ids[0]]

@@ -145,6 +145,36 @@ def test_a_failed_annotator_sees_each_check_and_can_be_let_in(app, client_as, ad
     assert got is not None and got["pair_id"] not in _gold(app)
 
 
+def test_a_retest_gives_fresh_checks_and_only_they_decide(app, client_as, add_pairs, clock, send):
+    """Issue 29: a person who failed is re-tested on check pairs they have not seen; passing those lets them in,
+    and their first answers no longer count against them (a retest also takes back a let-in)."""
+    ids = add_pairs(14, gold_first=2)
+    _returns(app, ids, [(10.0, 1.0 + i / 10) for i in range(14)])  # all clear: new gold can be made
+    ann, researcher = client_as(name="miss"), client_as("researcher")
+    first = []
+    for _ in range(2):  # both wrong: failed (needs 2 of 2)
+        p = _next(ann)
+        first.append(p["pair_id"])
+        _answer(app, ann, p["pair_id"], {"left": "right", "right": "left"}[_gold(app)[p["pair_id"]][1]])
+    clock.advance(21)
+    assert ann.get("/api/queue/why").json["reason"] == "not_qualified"
+    assert send(ann, "/api/runs/run1/retest/miss").status_code == 403  # researchers only
+    assert send(researcher, "/api/runs/run1/retest/nobody").status_code == 404
+    assert send(researcher, "/api/runs/run1/let-in/miss").json["qualification"] == "passed"
+    r = send(researcher, "/api/runs/run1/retest/miss").json  # the let-in is taken back: checks decide again
+    assert r["qualification"] == "qualifying" and r["fresh_checks"] >= 2
+    for _ in range(2):  # fresh check pairs, never the ones answered before; answered right this time
+        p = _next(ann)
+        assert p["pair_id"] in _gold(app) and p["pair_id"] not in first
+        _answer(app, ann, p["pair_id"], _gold(app)[p["pair_id"]][1])
+    clock.advance(21)
+    got = _next(ann)
+    assert got is not None, ann.get("/api/queue/why").json
+    assert got["pair_id"] not in _gold(app)  # passed: ordinary pairs now
+    table = {x["annotator"]: x for x in researcher.get("/api/agreement?run=run1").json["annotators"]}
+    assert table["miss"]["qualification"] == "passed" and table["miss"]["gold_answered"] == 4  # all still shown
+
+
 def test_gold_keeps_coming_at_the_run_rate(app, client_as, add_pairs, send, clock):
     ids = add_pairs(40, gold_first=1)
     _returns(app, ids, [(10.0, 1.0 + i / 10) for i in range(40)])  # all clear: gold can grow on demand
