@@ -213,7 +213,19 @@ $("instruction-form").addEventListener("submit", async (e) => {
     { instruction: $("instruction").value, watch_first: $("watch-first").checked,
       gold_first: Number($("gold-first").value), gold_pass: Number($("gold-pass").value),
       gold_rate: Number($("gold-rate").value) / 100, gold_margin: Number($("gold-margin").value) / 100 });
-  $("run-status").textContent = status < 300 ? `Run ${data.run_id}: annotators now read "${data.instruction}".` : data.error;
+  // A refusal is said next to the form, on the field it names (the server's message says how to fix it).
+  const fields = { gold_first: "gold-first", gold_pass: "gold-pass", gold_rate: "gold-rate", gold_margin: "gold-margin",
+    instruction: "instruction" };
+  for (const id of Object.values(fields)) $(id).removeAttribute("aria-invalid");
+  $("labeling-error").hidden = status < 300;
+  if (status >= 300) {
+    const msg = (data && data.error) || "Could not save these settings.";
+    $("labeling-error").textContent = msg;
+    const named = Object.keys(fields).find((k) => msg.startsWith(k)) || Object.keys(fields).find((k) => msg.includes(k));
+    if (named) { $(fields[named]).setAttribute("aria-invalid", "true"); $(fields[named]).focus(); }
+    return;
+  }
+  $("run-status").textContent = `Run ${data.run_id}: annotators now read "${data.instruction}".`;
   instructionShown = null;
   loadRuns();
 });

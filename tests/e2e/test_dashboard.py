@@ -56,7 +56,19 @@ def test_the_dashboard_fits_a_phone(server, tmp_path):  # noqa: F811 - the impor
         page.screenshot(path=str(tmp_path / "curves_1280.png"))
         steps_axes = page.inner_text("#plot-return-steps")
         caption = page.inner_text("#cap-return-steps")
+        # A refused setting is said next to the form, on the field, with how to fix it; a good one clears it
+        page.fill("#gold-first", "2")
+        page.fill("#gold-pass", "5")
+        page.click("#instruction-form button[type=submit]")
+        page.wait_for_selector("#labeling-error:not([hidden])")
+        refusal = page.inner_text("#labeling-error")
+        invalid = page.get_attribute("#gold-pass", "aria-invalid")
+        page.fill("#gold-pass", "2")
+        page.click("#instruction-form button[type=submit]")
+        page.wait_for_selector("#labeling-error", state="hidden")
+        assert page.get_attribute("#gold-pass", "aria-invalid") is None
         browser.close()
+    assert "gold_pass (5) cannot exceed gold_first (2)" in refusal and invalid == "true", refusal
     assert "env steps" in steps_axes and "eval return (true reward)" in steps_axes, steps_axes
     assert caption == "Evaluation return (mean action) vs env steps"
     assert widths["page"] <= 375 and widths["wrap"] <= 375, widths
