@@ -22,7 +22,7 @@ from learner.envs import make_env
 from learner.evaluate import Evaluator, eval_seeds
 from learner.loop_state import restore, save
 from learner.metrics import MetricsSink, NullSink, jsonable, nan_to_none
-from learner.person import BackgroundFit, queue_running_dry, take_back_withdrawn
+from learner.person import BackgroundFit, first_ask, next_ask_step, queue_running_dry, take_back_withdrawn
 from learner.queries import select_queries
 from learner.replay import ReplayBuffer
 from learner.reward_model import RewardEnsemble
@@ -131,12 +131,8 @@ class Learner:
 
     @property
     def first_ask(self) -> int:
-        """The env step of the first session: ``first_ask_step`` once the buffer holds a segment per query
-        of it (two per pair, end to end), else the end of pre-training."""
-        lc = self.cfg.loop
-        if not lc.first_ask_step:
-            return self.learning_starts
-        return min(self.learning_starts, max(lc.first_ask_step, 2 * lc.queries_per_session * lc.segment_length))
+        """The env step of the first session (``person.first_ask``)."""
+        return first_ask(self)
 
     @property
     def outstanding(self) -> int:
@@ -145,19 +141,8 @@ class Learner:
 
     @property
     def next_ask_step(self) -> int | None:
-        """The env step at which the next session's queries will be posted if nothing is outstanding
-        (None once the budget is spent): what the labeling page tells a person who finds no pair."""
-        lc = self.cfg.loop
-        if not self.uses_feedback or self.labels_asked >= lc.budget:
-            return None
-        s = self.step_count
-        if self.sessions == 0 and self.first_ask < self.learning_starts:
-            return max(s, self.first_ask)
-        if s <= self.learning_starts:
-            return self.learning_starts
-        if lc.ask_early and self.sessions:
-            return s + (-s) % max(1, lc.ask_check_every)
-        return s + (-(s - self.learning_starts)) % lc.feedback_every
+        """When the next session's queries will be posted (``person.next_ask_step``)."""
+        return next_ask_step(self)
 
     def _act(self) -> np.ndarray:
         if self.step_count < self.cfg.loop.seed_steps:

@@ -1,5 +1,7 @@
 """What the loop does differently when a person answers: ask early, fit in the background, take back.
 
+- ``first_ask``: ``LoopConfig.first_ask_step`` poses the first session from the random steps, so nobody
+  waits through pre-training; ``next_ask_step``: when the next session comes (what the page says).
 - ``queue_running_dry``: ``LoopConfig.ask_early`` posts the next session as soon as the teacher says few
   queries are left unanswered (``unanswered()``), instead of idling people until a session point.
 - ``BackgroundFit``: ``LoopConfig.fit_in_background`` fits a copy of the reward ensemble in a thread, so the
@@ -20,6 +22,31 @@ import numpy as np
 from learner.semi import train_reward
 
 Learner = Any  # learner.loop.Learner, which imports this module (no import back: tests/test_layout.py)
+
+
+def first_ask(learner: Learner) -> int:
+    """The env step of the first session: ``first_ask_step`` once the buffer holds a segment per query
+    of it (two per pair, end to end), else the end of pre-training."""
+    lc = learner.cfg.loop
+    if not lc.first_ask_step:
+        return learner.learning_starts
+    return min(learner.learning_starts, max(lc.first_ask_step, 2 * lc.queries_per_session * lc.segment_length))
+
+
+def next_ask_step(learner: Learner) -> int | None:
+    """The env step at which the next session's queries will be posted if nothing is outstanding
+    (None once the budget is spent): what the labeling page tells a person who finds no pair."""
+    lc = learner.cfg.loop
+    if not learner.uses_feedback or learner.labels_asked >= lc.budget:
+        return None
+    s, starts = learner.step_count, learner.learning_starts
+    if learner.sessions == 0 and first_ask(learner) < starts:
+        return max(s, first_ask(learner))
+    if s <= starts:
+        return starts
+    if lc.ask_early and learner.sessions:
+        return s + (-s) % max(1, lc.ask_check_every)
+    return s + (-(s - starts)) % lc.feedback_every
 
 
 def queue_running_dry(learner: Learner, step: int) -> bool:

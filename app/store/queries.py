@@ -11,16 +11,14 @@ from __future__ import annotations
 import functools
 import hashlib
 import hmac
-from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import and_, bindparam, exists, func, or_, select, true, update
+from sqlalchemy import and_, bindparam, exists, or_, select, true, update
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
-from app.store.gold import aware, gold_copy_answered, serve_of, unanswered_gold
-from app.store.models import CHOICES, Annotator, GoldServe, Label, Pair, Run
+from app.store.gold import aware, gold_copy_answered, serve_of
+from app.store.models import CHOICES, Annotator, GoldServe, Label, Pair
 
 CANDIDATES = 8
 #: What a late answer hears, on any pair: the reservation (or gold serve) ran out.
@@ -339,54 +337,6 @@ def record_oracle_label(session: Session, pair_id: str, choice: str, spec: str, 
     session.add(label)
     session.flush()
     return label
-
-
-@dataclass(frozen=True)
-class Progress:
-    """What the progress line shows."""
-
-    done_today: int
-    done_total: int
-    queue_left: int  # at most QUEUE_LEFT_CAP
-    queue_left_more: bool = False  # more than QUEUE_LEFT_CAP are left ("1000+")
-
-
-#: The progress line counts the pairs left for me up to this many ("1000+" beyond).
-QUEUE_LEFT_CAP = 1000
-
-
-def progress(session: Session, annotator_id: int, now: datetime) -> Progress:
-    """My answers today (UTC) and in all, and how many ready pairs I could still be given.
-
-    The count takes one step down for every answer, gold or not, and none for being handed a pair: it
-    counts ordinary pairs open to me that have no gold copy, plus gold pairs I have not answered (nor
-    labeled the original of), so it never tells a gold pair from another (RELIABILITY 32)."""
-    midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
-    mine = select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)
-    today = session.exec(mine.where(Label.created_at >= midnight)).scalar_one()
-    total = session.exec(mine).scalar_one()
-    has_copy = select(_COPIED.gold_of).where(_COPIED.gold_of.is_not(None))
-    ordinary = and_(
-        Pair.labels_count < Pair.labels_wanted,
-        or_(_free(now), Pair.reserved_by == annotator_id),
-        _not_labeled_by(annotator_id),
-        Pair.id.not_in(has_copy),
-    )
-    running = select(Run.id).where(Run.status == "running")  # as app.store.assign serves: running runs only
-    open_for_me = (
-        select(Pair.id)
-        .where(Pair.render_status == "ready", Pair.run_id.in_(running), or_(ordinary, unanswered_gold(annotator_id)))
-        .limit(QUEUE_LEFT_CAP + 1)  # the per-row checks stop here: a count of 50k pairs took 55 ms
-    )
-    me = session.get(Annotator, annotator_id)
-    if me is None or me.excluded:  # paused by the researcher: nothing is left for me (assign hands out none)
-        return Progress(done_today=today, done_total=total, queue_left=0, queue_left_more=False)
-    left = session.exec(select(func.count()).select_from(open_for_me.subquery())).scalar_one()
-    return Progress(done_today=today, done_total=total, queue_left=min(left, QUEUE_LEFT_CAP),
-                    queue_left_more=left > QUEUE_LEFT_CAP)  # fmt: skip
-
-
-_COPIED = aliased(Pair, name="copied")
 
 
 def labels_after(session: Session, run_id: str, after_id: int, settled_before: datetime) -> list[Label]:

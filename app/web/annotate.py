@@ -5,7 +5,7 @@ from __future__ import annotations
 from flask import Blueprint, abort, current_app, jsonify, render_template, request
 
 from app.config import Settings, iso_z
-from app.store import assign, db, gold, history, queries, queue_status
+from app.store import assign, db, gold, history, progress, queries, queue_status
 from app.store.instructions import instruction_of
 from app.store.models import Pair, Run
 from app.web.auth import current_user
@@ -172,7 +172,7 @@ def my_history():
 @bp.get("/api/me/progress")
 def my_progress():
     """My answers today and in all, and how many pairs are left for me (counted up to 1,000)."""
-    p = queries.progress(db.session(), _me(), _settings().clock())
+    p = progress.progress(db.session(), _me(), _settings().clock())
     body = {"done_today": p.done_today, "done_total": p.done_total, "queue_left": p.queue_left}
     if p.queue_left_more:
         body["queue_left_more"] = True  # more than queue_left: the page shows "1000+"

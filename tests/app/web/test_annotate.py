@@ -173,14 +173,14 @@ def test_my_history_shows_what_i_pressed_as_shown_and_what_i_may_change(client_a
 
 
 def test_progress_counts_the_queue_up_to_a_cap(client_as, add_pairs, monkeypatch):
-    from app.store import queries
+    from app.store import progress
 
-    monkeypatch.setattr(queries, "QUEUE_LEFT_CAP", 3)  # the real cap is 1,000 pairs
+    monkeypatch.setattr(progress, "QUEUE_LEFT_CAP", 3)  # the real cap is 1,000 pairs
     add_pairs(5)
     c = client_as()
     assert c.get("/api/me/progress").get_json() == {"done_today": 0, "done_total": 0, "queue_left": 3,
                                                     "queue_left_more": True}  # fmt: skip
-    monkeypatch.setattr(queries, "QUEUE_LEFT_CAP", 5)
+    monkeypatch.setattr(progress, "QUEUE_LEFT_CAP", 5)
     assert c.get("/api/me/progress").get_json()["queue_left"] == 5 and "queue_left_more" not in \
         c.get("/api/me/progress").get_json()
 
