@@ -173,11 +173,10 @@ def _since_retest(annotator_id: int, run_id: str):
 
 
 def _gold_answers(session: Session, annotator_id: int, run_id: str):
-    """(label choice, gold answer, answered at, retested) of my answers on the run's gold pairs since my last
-    re-test there, oldest first (``retested``: whether I was re-tested, on every row; no rows: unknown)."""
-    retested = exists().where(Retest.run_id == run_id, Retest.annotator_id == annotator_id)
+    """(label choice, gold answer, answered at) of my answers on the run's gold pairs since my last re-test
+    there, oldest first."""
     return session.exec(
-        select(Label.choice, Pair.gold_answer, Label.created_at, retested)
+        select(Label.choice, Pair.gold_answer, Label.created_at)
         .join(Pair, Pair.id == Label.pair_id)
         .where(Label.annotator_id == annotator_id, Pair.run_id == run_id, Pair.gold_answer.is_not(None),
                _since_retest(annotator_id, run_id))
@@ -231,7 +230,7 @@ def qualification(session: Session, annotator_id: int, run: Run, settled_before:
     if let_in:
         return Qualification("passed", 0, 0, needed, first)  # let in by a researcher
     given = _gold_answers(session, annotator_id, run.id)[:first]
-    settled = [(c, g) for c, g, at, _ in given if settled_before is None or aware(at) < settled_before]
+    settled = [(c, g) for c, g, at in given if settled_before is None or aware(at) < settled_before]
     answered, right = len(settled), sum(choice == g for choice, g in settled)
     if right + (first - answered) < needed:
         return Qualification("failed", answered, right, needed, first)
@@ -244,7 +243,7 @@ def qualification(session: Session, annotator_id: int, run: Run, settled_before:
         return Qualification("qualifying", answered, right, needed, first)
     if len(given) > answered:  # the rest is decided once those answers can no longer be taken back
         return Qualification("pending", answered, right, needed, first)
-    if (given[0][3] if given else _retested(session, annotator_id, run.id)):
+    if _retested(session, annotator_id, run.id):
         # re-tested after failing: no gold left for me means waiting for new checks, never unchecked labels
         return Qualification("qualifying", answered, right, needed, first)
     if answered and right * first < needed * answered:

@@ -11,7 +11,7 @@ from sqlmodel import Session
 
 from app.store.gold import unanswered_gold
 from app.store.models import Annotator, Label, Pair, Run
-from app.store.queries import _free, _not_labeled_by
+from app.store.queries import is_free, not_labeled_by
 
 
 @dataclass(frozen=True)
@@ -41,8 +41,8 @@ def progress(session: Session, annotator_id: int, now: datetime) -> Progress:
     has_copy = select(_COPIED.gold_of).where(_COPIED.gold_of.is_not(None))
     ordinary = and_(
         Pair.labels_count < Pair.labels_wanted,
-        or_(_free(now), Pair.reserved_by == annotator_id),
-        _not_labeled_by(annotator_id),
+        or_(is_free(now), Pair.reserved_by == annotator_id),
+        not_labeled_by(annotator_id),
         Pair.id.not_in(has_copy),
     )
     running = select(Run.id).where(Run.status == "running")  # as app.store.assign serves: running runs only

@@ -34,11 +34,13 @@ class QueueError(Exception):
         self.message = message
 
 
-def _free(now: datetime):
+def is_free(now: datetime):
+    """SQL: the pair is held by nobody, or its reservation ran out before ``now``."""
     return or_(Pair.reserved_by.is_(None), Pair.reserved_until < now)
 
 
-def _not_labeled_by(annotator_id: int):
+def not_labeled_by(annotator_id: int):
+    """SQL: ``annotator_id`` has not answered the pair."""
     return ~exists().where(and_(Label.pair_id == Pair.id, Label.annotator_id == annotator_id))
 
 
@@ -67,8 +69,8 @@ def _claim_statements(postgres: bool, with_runs: bool):
         .where(
             Pair.render_status == "ready",
             Pair.labels_count < Pair.labels_wanted,
-            _free(NOW),
-            _not_labeled_by(ME),
+            is_free(NOW),
+            not_labeled_by(ME),
             ~gold_copy_answered(ME),  # not seen already, as a gold pair
             Pair.id.not_in(EXCLUDE),
             in_runs,
@@ -82,7 +84,7 @@ def _claim_statements(postgres: bool, with_runs: bool):
     def take(pair_id):
         return (
             update(Pair)
-            .where(Pair.id == pair_id, Pair.labels_count < Pair.labels_wanted, _free(NOW))
+            .where(Pair.id == pair_id, Pair.labels_count < Pair.labels_wanted, is_free(NOW))
             .values(reserved_by=ME, reserved_until=UNTIL, shown_at=NOW)
         )
 
@@ -300,7 +302,7 @@ def undo_label(
     )
     session.exec(  # hold it for me again unless someone else took it meanwhile
         update(Pair)
-        .where(Pair.id == pair_id, _free(now))
+        .where(Pair.id == pair_id, is_free(now))
         .values(reserved_by=annotator_id, reserved_until=now + timedelta(seconds=lease_s), shown_at=now)
     )
 
