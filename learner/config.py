@@ -140,8 +140,10 @@ class SemiConfig:
     """One crop start for both sides of a pair; SURF draws one per side (False). Chosen on the validation
     pools: +0.03 to +0.15 on button-press at 50 labels for surf/cr/fixmatch/ns, strapper a tie, walker
     within ±0.009 (docs/benchmarks.md, ablation)."""
-    semi_peer_alpha: float = 1.0
-    """α of the peer term: Eq. peerloss has 1 (the paper's); 0 turns STRAPPER into NS-with-crops."""
+    semi_peer_alpha: float = 0.1
+    """α of the peer term; Eq. peerloss has 1 (``strapper-paper``), 0 turns STRAPPER into NS-with-crops. 0.1 was
+    chosen on the validation pools (aligned starts, 5 paired seeds): ≥ α = 1 and ≥ the bounded α = 1 in all four
+    env × budget cells, +0.086 / +0.036 on button-press at 50 / 200 labels (docs/benchmarks.md, issue 24)."""
     semi_peer_bounded: bool = False
     """Peer term on Liu & Guo's stable CE −(y·log(P + ε) + (1−y)·log(1−P + ε)), ε = 1e-5: each pair's ℓ(P(σ_n1), ỹ_n2)
     ≤ −log ε ≈ 11.5 nats and its push fades past |logit| ≈ 11.5 (labeled, pseudo-label terms keep the exact CE);

@@ -29,7 +29,8 @@ from learner.bench.fit_log import read_journal
 from learner.bench.report import Baseline
 from learner.bench.reward import DEFAULT_METHODS, BenchConfig, paper_config, run_benchmark
 from learner.bench.runner import Runner
-from learner.config import PAPER_PEER
+from learner.config import PAPER_PEER, reward_schedule
+from learner.envs import ENVS
 
 MAIN_ENVS = ("walker_walk", "button-press")
 BREADTH_ENVS = ("quadruped_walk", "window-open", "door-open", "drawer-open")
@@ -79,7 +80,21 @@ def _validation() -> list[TierRun]:
             runs.append(TierRun(f"alpha{alpha:g}-aligned-{e}", e, ("strapper",), (50, 200), FIVE,
                                 sets={"pool_seed": 1, "semi_peer_alpha": alpha}, aligned_crops=True))  # fmt: skip
         runs += _peer_runs(e)
+        runs += _converge_runs(e)
     return runs
+
+
+#: Multiples of the family's update schedule the chosen strapper (α = 0.1, aligned) is refit at: with its own
+#: ×1 (``alpha0.1-aligned-{env}``) they are its accuracy-vs-updates curve (issue 24: convergence of the pick).
+CONVERGE_FACTORS = (0.5, 2.0)
+
+
+def _converge_runs(env: str) -> list[TierRun]:
+    """strapper at α = 0.1 with aligned starts, refit at ``CONVERGE_FACTORS`` × the schedule's updates."""
+    updates, epochs = reward_schedule(ENVS[env].family)
+    return [TierRun(f"converge-x{f:g}-alpha0.1-aligned-{env}", env, ("strapper",), (50, 200), FIVE,
+                    sets={"pool_seed": 1, "semi_peer_alpha": 0.1, "reward_updates": round(f * updates),
+                          "reward_update_epochs": f * epochs}, aligned_crops=True) for f in CONVERGE_FACTORS]  # fmt: skip
 
 
 #: The peer-term variants of issue 24 (a peer term that cannot outweigh the labels), each on top of Eq. peerloss
@@ -136,9 +151,16 @@ TIERS: dict[str, list[TierRun]] = {
 }  # fmt: skip
 
 
+#: strapper's α in every tier run that does not set one: the default when the tiers ran (Eq. peerloss's).
+TIER_ALPHA = PAPER_PEER["semi_peer_alpha"]
+
+
 def tier_config(run: TierRun) -> BenchConfig:
     """The BenchConfig of one tier run: the cpu (or paper) sizes with ``run.sets`` applied."""
     cfg = paper_config() if run.paper else BenchConfig()
+    # Every tier ran with α = 1 as strapper's default; the default's later change (to the validation's 0.1) must not
+    # change what their journals hold, so α = 1 stays their base and a row that wants another α says so.
+    cfg = replace(cfg, semi=replace(cfg.semi, semi_peer_alpha=TIER_ALPHA))
     for key, value in {"semi_crop_aligned": run.aligned_crops, **run.sets}.items():
         for part in ("semi", "reward"):
             sub = getattr(cfg, part)

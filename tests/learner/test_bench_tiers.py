@@ -21,6 +21,16 @@ def test_tier_runs_are_well_formed(name):
             assert getattr(holder, key) == value
 
 
+def test_tiers_keep_the_alpha_they_ran_with_when_the_default_moves():
+    from learner.bench.reward import BenchConfig, journal_config
+
+    assert BenchConfig().semi.semi_peer_alpha == 0.1  # strapper's default since issue 24's validation sweep
+    for runs in TIERS.values():
+        for r in runs:
+            want = r.sets.get("semi_peer_alpha", 1.0)  # Eq. peerloss's α was the default when every tier ran
+            assert journal_config(tier_config(r))["semi"]["semi_peer_alpha"] == want
+
+
 def test_tier_sizes_match_the_issue():
     main = TIERS["main"]
     assert {r.env for r in main} == {"walker_walk", "button-press"}

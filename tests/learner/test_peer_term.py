@@ -121,7 +121,7 @@ def test_strapper_paper_ignores_the_knobs_and_strapper_reads_them(peer_calls):
         m = train_reward(method, model, lab, y, unl, cfg, np.random.default_rng(3), updates=12)
         return model.member_probs(unl), m["loss"]
 
-    literal, literal_loss = probs("strapper", SCFG)
+    literal, literal_loss = probs("strapper", replace(SCFG, **PAPER_PEER))
     peer_calls.clear()
     paper, paper_loss = probs("strapper-paper", replace(SCFG, **KNOBS))
     assert {(c["alpha"], c["u"], c["bounded"]) for c in peer_calls} == {(1.0, 64, False)}
@@ -129,7 +129,8 @@ def test_strapper_paper_ignores_the_knobs_and_strapper_reads_them(peer_calls):
     assert paper_loss == literal_loss
     tuned, _ = probs("strapper", replace(SCFG, **KNOBS))
     assert np.abs(tuned - literal).max() > 1e-3
-    assert replace(SCFG, **PAPER_PEER) == SCFG  # today's defaults are the literal form
+    # strapper's default α is the validation pools' 0.1 (issue 24); every other peer knob sits at the literal form.
+    assert replace(SCFG, **PAPER_PEER) == replace(SCFG, semi_peer_alpha=1.0) and SCFG.semi_peer_alpha == 0.1
 
 
 def test_set_reaches_the_knobs_and_refuses_bad_values():
