@@ -246,6 +246,9 @@ class LoopConfig:
     """k of the k-NN state-entropy estimate (PEBBLE)."""
     threads: int = 0
     """torch intra-op threads; 0 = all cores."""
+    device: str = "cpu"
+    """torch device of SAC and the reward model: cpu, cuda, cuda:N or auto (a GPU when one is visible). Where a
+    run computes, not what: journals and checkpoints ignore it, as they do ``threads``."""
     replay_capacity: int = 0
     """Replay slots; 0 = ``steps`` (PEBBLE keeps every transition)."""
 

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from learner.config import RunConfig, schedule_updates
+from learner.device import resolve_device
 from learner.envs import make_env
 from learner.evaluate import Evaluator, eval_seeds
 from learner.loop_state import restore, save
@@ -85,12 +86,11 @@ class Learner:
                 f"{avail / 2**30:.1f} GiB is available; lower loop.steps or loop.replay_capacity"
             )
         self.buffer = ReplayBuffer(capacity, self.env.obs_dim, self.env.act_dim, self.env.state_dim)
-        self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac, seed=lc.seed)
+        device = resolve_device(lc.device)
+        self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac, seed=lc.seed, device=device)
         self.uses_feedback = lc.method != "sac"
-        self.reward_model = (
-            RewardEnsemble(self.env.obs_dim, self.env.act_dim, cfg.reward, seed=lc.seed)
-            if self.uses_feedback else None
-        )
+        self.reward_model = (RewardEnsemble(self.env.obs_dim, self.env.act_dim, cfg.reward, seed=lc.seed,
+                                            device=device) if self.uses_feedback else None)  # fmt: skip
         self.teacher = as_query_teacher(teacher if teacher is not None else make_teacher(lc.teacher, lc.seed))
         self.oracle = ScriptedTeacher(TeacherConfig(), seed=lc.seed + 1)  # held-out accuracy only
         self.sink = sink or NullSink()

@@ -35,7 +35,7 @@ class Actor(nn.Module):
         log_std = torch.tanh(log_std)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1)
         if deterministic:
-            return torch.tanh(mu), torch.zeros(obs.shape[0], 1)
+            return torch.tanh(mu), mu.new_zeros(obs.shape[0], 1)
         std = log_std.exp()
         u = mu + std * torch.randn_like(mu)
         a = torch.tanh(u)

@@ -33,7 +33,8 @@ def bench_group() -> None:
 @click.option("--report-only", is_flag=True, help="Only rewrite summary.json, table.md and eval.png from the journal.")
 @click.option("--minutes", type=click.FloatRange(min=0.1), default=None,
               help="End this slice after M minutes: unfinished runs checkpoint and go on at the next call.")
-def returns_command(study, out, arms, seeds, jobs, report_only, minutes) -> None:
+@click.option("--device", default="cpu", show_default=True, help="torch device: cpu, cuda, cuda:N or auto.")
+def returns_command(study, out, arms, seeds, jobs, report_only, minutes, device) -> None:
     """The return study in slices: every finished (arm, seed) run is journaled in OUT/runs.jsonl."""
     from learner.bench.returns import STUDIES, run_study
 
@@ -41,7 +42,7 @@ def returns_command(study, out, arms, seeds, jobs, report_only, minutes) -> None
         raise click.BadParameter(f"unknown study {study!r}; choose one of {', '.join(STUDIES)}", param_hint="--study")
     try:
         summary = run_study(study, out, [a for a in arms.split(",") if a] or None, _int_list(seeds) or None, jobs,
-                            report_only, minutes=minutes)  # fmt: skip
+                            report_only, minutes=minutes, device=device)  # fmt: skip
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     left = "; ".join(f"{k} at step {v:,}" for k, v in summary["unfinished"].items())
@@ -109,3 +110,35 @@ def loop_command(env, method, steps, budget, seeds, out, preset_name, overrides,
 
 bench_group.add_command(render_command)
 bench_group.add_command(reward_command)
+
+
+@bench_group.command("gpu")
+@click.option("--out", type=click.Path(file_okay=False), required=True, help="Folder: size/, returns/<study>/, gpu.json.")
+@click.option("--device", default="auto", show_default=True, help="torch device: cuda, cuda:N, auto or cpu.")
+@click.option("--envs", default="button-press,walker_walk", show_default=True, help="Comma-separated envs.")
+@click.option("--part", "parts", default="size,returns", show_default=True, help="size, returns or both.")
+@click.option("--minutes", type=click.FloatRange(min=0.1), default=None,
+              help="End each return study's slice after M minutes (the same command goes on).")
+@click.option("--tiny", is_flag=True, help="The same path at seconds' scale, on any machine (a check, not a result).")
+def gpu_command(out, device, envs, parts, minutes, tiny) -> None:
+    """The size tier and the return study at the paper's scale, one process per seed, rendering off."""
+    import os
+
+    os.environ["MUJOCO_GL"] = "disable"  # this command's own process; its spawned workers inherit it
+    from learner.bench.gpu import run_gpu
+    from learner.bench.returns import STUDY_ENVS
+
+    names = tuple(e for e in envs.split(",") if e)
+    chosen = tuple(p for p in parts.split(",") if p)
+    if not names or set(names) - set(STUDY_ENVS):
+        raise click.BadParameter(f"choose from {', '.join(STUDY_ENVS)}", param_hint="--envs")
+    if not chosen or set(chosen) - {"size", "returns"}:
+        raise click.BadParameter("size, returns or size,returns", param_hint="--part")
+    try:
+        report = run_gpu(out, device, names, tiny, chosen, minutes)
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
+    for part, info in report["parts"].items():
+        click.echo(f"{part}: {info['wall_s']:.0f} s" + (f", unfinished {info['unfinished']}" if info.get("unfinished")
+                                                         else ""))  # fmt: skip
+    click.echo(f"device {report['device']} ({report['gpu'] or 'no GPU'}); report in {out}/gpu.json")

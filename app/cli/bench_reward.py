@@ -84,27 +84,34 @@ def _apply_sets(cfg, overrides):
                    "--labels, which then fits only those budgets now: a slice). A run without pebble (the "
                    "ablation's) is compared with the pebble of the run it names, read from its journal in "
                    "--out/<run> or, for another tier's, --out/../<tier>/<run>: give tiers sibling folders.")
+@click.option("--device", default="cpu", show_default=True,
+              help="torch device of the fits: cpu, cuda, cuda:N or auto (a GPU when one is visible).")
 @click.option("--only", default="", help="With --tier: comma-separated run names to do (default all).")
 @click.option("--report-only", is_flag=True,
               help="Fit nothing: write the tables from the fits already journaled in --out (a stopped sweep so far).")
 def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, cache_dir, jobs, ray_address, size,
-                   validation, time_costs, overrides, tier, only, report_only) -> None:
+                   validation, time_costs, overrides, tier, device, only, report_only) -> None:
     """Train every method at every label budget and seed; write results.csv, table.md, accuracy.png."""
     from dataclasses import replace
 
     from learner.bench.pairs_jsonl import PairFileError
     from learner.bench.reward import BenchConfig, paper_config, quick_config, run_benchmark, time_reward_learning
     from learner.bench.runner import make_runner
+    from learner.device import resolve_device
     from learner.semi import METHODS
     from learner.teachers import make_teacher
 
     _check_ray(ray_address)
+    try:
+        resolve_device(device)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--device") from None
     if tier is not None:
         from learner.bench.tiers import run_tier
 
         slice_ = tuple(_int_list(labels, "--labels")) if labels else ()
         done = run_tier(tier, out, make_runner(jobs, ray_address), cache_dir, tuple(n for n in only.split(",") if n),
-                        report_only=report_only, labels=slice_)  # fmt: skip
+                        report_only=report_only, labels=slice_, device=device)  # fmt: skip
         for r in done:
             click.echo(f"{r['name']}: {r['fits']} fits in {r['wall_s']:.0f} s -> {out}/{r['name']}/")
         return
@@ -125,7 +132,7 @@ def reward_command(env, labels, methods, seeds, out, pool_file, teacher, quick, 
     cfg = quick_config() if quick else paper_config() if size == "paper" else BenchConfig()
     if validation:
         cfg = replace(cfg, pool_seed=1)
-    cfg = _apply_sets(cfg, overrides)
+    cfg = _apply_sets(replace(cfg, device=device), overrides)
     try:
         rows = run_benchmark(env, budgets, names, _int_list(seeds, "--seeds"), out, cfg, pool_file=pool_file,
                              teacher=teacher, cache_dir=cache_dir, runner=make_runner(jobs, ray_address),

@@ -18,13 +18,14 @@ import json
 import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from learner.bench import loop as bench_loop
 from learner.bench.loop import _run_local, _summarise, make_config
 from learner.bench.plots import plot_eval
 from learner.config import RunConfig
+from learner.device import resolve_device
 from learner.envs import ENVS
 
 EVAL = ("eval_every=10000", "eval_episodes=10")  # B-Pref's evaluation schedule
@@ -53,9 +54,25 @@ class Study:
 
 
 SAC = Arm("sac", "sac")
-#: SAC on the true reward, 2 seeds, long: where on this machine has it learned the task? (step 1)
+#: The study's arms (issue 24, item 4): SAC on the true reward, pebble, surf (aligned crop starts, the default),
+#: STRAPPER as Eq. peerloss reads literally, and strapper at the validation pools' pick (α = 0.1, the default).
+RETURN_ARMS = (SAC, Arm("pebble", "pebble"), Arm("surf", "surf"), Arm("strapper-paper", "strapper-paper"),
+               Arm("strapper", "strapper"))  # fmt: skip
+STUDY_ENVS = ("button-press", "walker_walk")
+
+
+def _paper_study(env: str) -> Study:
+    """The paper's scale for a GPU: its preset's horizon, budget and schedule, five paired seeds."""
+    from learner.config import preset
+
+    loop = preset("paper", env).loop
+    return Study(env, loop.steps, loop.budget, RETURN_ARMS, tuple(range(5)), preset="paper")
+
+
 STUDIES: dict[str, Study] = {
-    f"calibrate-{env}": Study(env, 200_000, 0, (SAC,), (0, 1)) for env in ("button-press", "walker_walk")
+    # SAC on the true reward, 2 seeds, long: where on this machine has it learned the task? (step 1)
+    **{f"calibrate-{env}": Study(env, 200_000, 0, (SAC,), (0, 1)) for env in STUDY_ENVS},
+    **{f"paper-{env}": _paper_study(env) for env in STUDY_ENVS},
 }
 
 
@@ -68,16 +85,18 @@ def study_arms(study: Study, names: list[str] | None) -> list[Arm]:
     return [known[n] for n in names] if names else list(study.arms)
 
 
-def arm_config(study: Study, arm: Arm, seed: int, threads: int) -> RunConfig:
+def arm_config(study: Study, arm: Arm, seed: int, threads: int, device: str = "cpu") -> RunConfig:
     """The run's config: the preset, the study's horizon and budget, its lines, then the arm's."""
-    return make_config(study.env, arm.method, seed, study.steps, study.budget, study.preset,
-                       [*study.sets, *arm.sets], threads)  # fmt: skip
+    cfg = make_config(study.env, arm.method, seed, study.steps, study.budget, study.preset,
+                      [*study.sets, *arm.sets], threads)  # fmt: skip
+    return replace(cfg, loop=replace(cfg.loop, device=device))
 
 
 def fingerprint(cfg: RunConfig) -> str:
     """What a journaled run must match to be reused: every config field (threads aside)."""
     d = cfg.as_dict()
-    d.get("loop", {}).pop("threads", None)
+    for where in ("threads", "device"):  # how and where a run computes, not what it computes
+        d.get("loop", {}).pop(where, None)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -152,11 +171,12 @@ def _study_worker(cfg: RunConfig, run_dir: str, deadline: float | None, slice_st
 
 def run_study(name: str, out: str | Path, arms: list[str] | None = None, seeds: list[int] | None = None,
               jobs: int = 0, report_only: bool = False, show_progress: bool = True,
-              study: Study | None = None, minutes: float | None = None) -> dict:  # fmt: skip
+              study: Study | None = None, minutes: float | None = None, device: str = "cpu") -> dict:  # fmt: skip
     """Run the (arm, seed) runs of study ``name`` the journal lacks (for at most ``minutes``; unfinished
-    runs go on in the next slice), then write the report from the journal. ``study`` overrides the
-    registry (tests). Returns the summary, with ``unfinished``: ``{"arm seed": env step}``."""
+    runs go on in the next slice) on ``device``, then write the report from the journal. ``study`` overrides
+    the registry (tests). Returns the summary, with ``unfinished``: ``{"arm seed": env step}``."""
     study = study or STUDIES[name]
+    resolve_device(device)  # a machine without the GPU asked for fails here, before any run starts
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     chosen = study_arms(study, arms)
@@ -178,7 +198,7 @@ def run_study(name: str, out: str | Path, arms: list[str] | None = None, seeds: 
         jobs = jobs or min(len(todo), os.cpu_count() or 1)
         threads = max(1, (os.cpu_count() or 1) // jobs)
         deadline = None if minutes is None else time.time() + 60 * minutes
-        tasks = [((arm.name, seed), _study_worker, (arm_config(study, arm, seed, threads),
+        tasks = [((arm.name, seed), _study_worker, (arm_config(study, arm, seed, threads, device),
                                                      str(_partial(out, arm.name, seed, fp)), deadline))
                  for arm, seed, _, fp in todo]  # fmt: skip
         fps = {(arm.name, seed): fp for arm, seed, _, fp in todo}

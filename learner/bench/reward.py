@@ -41,6 +41,7 @@ from learner.config import (
     reward_schedule,
     schedule_updates,
 )
+from learner.device import resolve_device
 from learner.envs import ENVS
 from learner.reward_model import RewardEnsemble
 from learner.semi import METHODS, train_reward, unlabeled_ratio_for
@@ -75,6 +76,8 @@ class BenchConfig:
     """pebble's held-out accuracy is also measured after these multiples of the schedule's updates."""
     margin: int = 0
     """JSONL pairs only: steps on each side outside the labeled window (a generated pool knows its own)."""
+    device: str = "cpu"
+    """torch device of the fits (cpu, cuda, cuda:N, auto); where, not what: journals leave it out."""
 
 
 def quick_config() -> BenchConfig:
@@ -126,12 +129,12 @@ def _split(source: Source, n: int, n_unl: int, seed: int, cfg: BenchConfig) -> S
     return pool_split(data, n, n_unl, seed, cfg.test_fraction, cfg.eval_pairs, cfg.trap_fraction)
 
 
-def _unlabeled(source: Source, split: Split) -> PairSet | object:
+def _unlabeled(source: Source, split: Split, device: str) -> PairSet | object:
     """The split's unlabeled pairs; for a pool, as a PairSet over the pool's segments (no dense copy)."""
     if source.file is not None:
         return split.unlabeled
     pool = _load(source)
-    segs = torch.as_tensor(np.concatenate([pool.obs, pool.actions], -1))  # (M, S, D)
+    segs = torch.as_tensor(np.concatenate([pool.obs, pool.actions], -1), device=device)  # (M, S, D)
     return PairSet(segs, split.index["unlabeled"], pool.rewards)
 
 
@@ -215,7 +218,8 @@ def fit_task(source: Source, method: str, n: int, seed: int, cfg: BenchConfig, t
     y_true = ScriptedTeacher(TeacherConfig(), seed).label(labeled)
     label_accuracy = float(1 - np.abs(y[given] - y_true[given]).mean()) if given.any() else math.nan
     obs_dim, act_dim = split.labeled.left.obs.shape[-1], split.labeled.left.actions.shape[-1]
-    model = RewardEnsemble(obs_dim, act_dim, cfg.reward, seed=seed)  # same initial weights for every method
+    device = resolve_device(cfg.device)
+    model = RewardEnsemble(obs_dim, act_dim, cfg.reward, seed=seed, device=device)  # same initial weights for all
     updates = schedule_updates(int((~np.isnan(y)).sum()), cfg.reward)
     rng = np.random.default_rng([seed, 11])
     t0 = time.perf_counter()
@@ -226,8 +230,8 @@ def fit_task(source: Source, method: str, n: int, seed: int, cfg: BenchConfig, t
         metrics, fit_s = {k: at[k] for k in ROW_METRICS}, at["fit_s"]
         info = {**info, "updates": updates, "train_accuracy": at["train_accuracy"]}
     else:
-        info = train_reward(method, model, split.labeled, y, _unlabeled(source, split), cfg.semi, rng, split.margin,
-                            updates)  # fmt: skip
+        info = train_reward(method, model, split.labeled, y, _unlabeled(source, split, device), cfg.semi, rng,
+                            split.margin, updates)  # fmt: skip
         fit_s = time.perf_counter() - t0
         metrics = evaluate(model, split, y_test)
     teacher_fit = info.get("teacher_fit", {})
@@ -250,8 +254,10 @@ _BEFORE_PEER_KNOBS = {k: v for k, v in PAPER_PEER.items() if k != "semi_peer_alp
 
 
 def journal_config(cfg: BenchConfig) -> dict:
-    """``asdict(cfg)`` as a journal fingerprints it: peer knobs at :data:`_BEFORE_PEER_KNOBS`' values left out."""
+    """``asdict(cfg)`` as a journal fingerprints it: the device, and peer knobs at :data:`_BEFORE_PEER_KNOBS`'
+    values, left out."""
     out = asdict(cfg)
+    del out["device"]  # where the fits ran, not what they were: a GPU slice resumes a CPU journal
     for key, value in _BEFORE_PEER_KNOBS.items():
         if getattr(cfg.semi, key) == value:
             del out["semi"][key]

@@ -184,9 +184,10 @@ def baseline_of(run: TierRun, tier: str, out: Path) -> Baseline | None:
 
 def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir: str | Path | None = None,
              only: tuple[str, ...] = (), report_only: bool = False,
-             labels: tuple[int, ...] = ()) -> list[dict]:  # fmt: skip
+             labels: tuple[int, ...] = (), device: str = "cpu") -> list[dict]:  # fmt: skip
     """Every run of tier ``name`` (or the ``only`` ones) into ``out/<run>/``; returns their summaries.
-    ``labels``: fit only these budgets now (a slice; each run's report still covers its whole journal)."""
+    ``labels``: fit only these budgets now (a slice; each run's report still covers its whole journal);
+    ``device``: where the fits compute (journals do not record it)."""
     if name not in TIERS:
         raise ValueError(f"unknown tier {name!r}; choose one of {', '.join(TIERS)}")
     out = Path(out)
@@ -200,7 +201,7 @@ def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir
             continue
         t0 = time.perf_counter()
         rows = run_benchmark(run.env, list(run.labels), list(run.methods), list(run.seeds), out / run.name,
-                             tier_config(run), teacher=run.teacher, cache_dir=cache_dir, runner=runner,
+                             replace(tier_config(run), device=device), teacher=run.teacher, cache_dir=cache_dir, runner=runner,
                              report_only=report_only, fit_labels=labels or None,
                              baseline=baseline_of(run, name, out))  # fmt: skip
         if report_only:  # the log keeps the wall time of the runs that fitted
