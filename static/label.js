@@ -13,7 +13,6 @@ const KEYS = {
 let deck = []; // [{pair, left, right}] — deck[0] is on screen, deck[1] preloaded
 let playing = true;
 let speed = 1;
-let shownAt = 0;
 let busy = false;
 let last = null; // {pairId, until}
 let undoTimer = 0;
@@ -69,11 +68,12 @@ async function fetchPair() {
 }
 
 async function fillDeck() {
+  if (paused) return; // "Done for now" holds no pairs: none is fetched (and reserved) until Continue
   while (deck.length < 2) {
     const pair = await fetchPair();
     if (!pair) break;
     deck.push(makeCard(pair));
-    if (deck.length === 1) show();
+    if (deck.length === 1) { show(); refreshProgress(); } // the queue line counted before this pair came
   }
   if (deck.length === 0) showEmpty();
 }
@@ -157,7 +157,7 @@ function show() {
     v.playbackRate = speed;
     v.currentTime = 0;
   }
-  shownAt = performance.now();
+  card.shownAt = null; // set at the first frame the person can see (tick), not behind the task box
   card.seen = 0;
   card.lastT = 0;
   setWatched(card, card.watched);
@@ -165,10 +165,9 @@ function show() {
 }
 
 // Answers wait until both clips have played through once (a run setting): seconds played count, jumps
-// (scrubbing) do not. The response time starts then.
+// (scrubbing) do not. The response time runs from the pair's first moment on screen, watching included.
 function setWatched(card, yes) {
   card.watched = yes;
-  if (yes) shownAt = performance.now();
   root.classList.toggle("unwatched", !yes);
   for (const b of document.querySelectorAll("[data-choice]")) b.disabled = !yes;
   $("watch-hint").hidden = yes;
@@ -207,6 +206,7 @@ function tick() {
   if (card && card.left.readyState >= 2 && !onScreen()) {
     card.lastT = card.left.currentTime; // time played out of sight is not watching
   } else if (card && card.left.readyState >= 2) {
+    if (card.shownAt == null) card.shownAt = performance.now();
     const [a, b] = [card.left, card.right];
     const frame = 1 / (card.pair.fps || 30);
     const dur = Math.min(a.duration || 0, b.duration || a.duration || 0);
@@ -235,7 +235,7 @@ async function answer(choice) {
   if (!card.watched) { say("Watch both clips to the end first.", false); return; }
   busy = true;
   root.classList.add("busy");
-  const ms = Math.round(performance.now() - shownAt);
+  const ms = Math.round(performance.now() - (card.shownAt ?? performance.now()));
   try {
     const { status, data } = await api("POST", `/api/pairs/${encodeURIComponent(card.pair.pair_id)}/label`, { choice, response_ms: ms });
     if (status === 201) {
@@ -348,16 +348,19 @@ async function doneForNow() {
   const pace = t.median_response_ms === null ? "" : `, median ${(t.median_response_ms / 1000).toFixed(1)} s per label`;
   $("summary-text").textContent = `Today: ${t.labels_today} label${t.labels_today === 1 ? "" : "s"}${pace}. Thank you!`;
   paused = true;
+  clearTimeout(emptyTimer);
   for (const v of videos()) v.pause();
   $("summary").hidden = false;
+  say("", false);
   $("watch-hint").hidden = true;
-  $("clips").hidden = $("transport").hidden = $("answers").hidden = true;
+  $("clips").hidden = $("transport").hidden = $("answers").hidden = $("empty").hidden = $("done").hidden = true;
   $("resume").focus();
 }
 
 function resume() {
   paused = false;
   $("summary").hidden = true;
+  $("done").hidden = false;
   if (current()) show(); else fillDeck();
 }
 

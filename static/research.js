@@ -234,6 +234,7 @@ $("new-run").addEventListener("submit", async (e) => {
   e.preventDefault();
   const f = new FormData(e.target);
   const { status, data } = await api("POST", "/api/runs", { env: f.get("env"), method: f.get("method"), teacher: f.get("teacher"), budget: Number(f.get("budget")) });
+  if (status === 201) selectRun(data.run_id); // the new run is what the settings, plots and export now show
   if (status === 201 && e.submitter && e.submitter.value === "start") {
     await act("POST", `/api/runs/${data.run_id}/start`); // "Create and start": the run needs nothing more
   } else {
