@@ -106,6 +106,9 @@ PEER_VARIANTS: dict[str, dict] = {
     "bounded-ramp-labeled": {"semi_peer_bounded": True, "semi_peer_warmup": 0.1, "semi_peer_ramp": 0.2,
                              "semi_unlabeled_batch": "labeled"},
     "alpha0.1": {"semi_peer_alpha": 0.1},  # the ablation's pick (alpha0.1-aligned-*), pinned like the rest
+    # α = 0.1 still let the live loop's student drift off its labels (train 0.70-0.93 on cartpole): the bound
+    # with it, added after that run (docs/benchmarks.md, "The live loop").
+    "bounded-alpha0.1": {"semi_peer_bounded": True, "semi_peer_alpha": 0.1},
 }  # fmt: skip
 
 

@@ -148,7 +148,7 @@ def test_the_peer_sweep_pairs_with_aligned_strapper_and_pins_every_knob():
     for env in ("walker_walk", "button-press"):
         base = runs[f"aligned-{env}"]  # strapper at α = 1 with aligned starts: what every variant pairs with
         peer = [r for r in runs.values() if r.name.startswith("peer-") and r.env == env]
-        assert len(peer) <= 6 and {r.name for r in peer} == {f"peer-{v}-aligned-{env}" for v in
+        assert len(peer) <= 7 and {r.name for r in peer} == {f"peer-{v}-aligned-{env}" for v in
                                                              ("paper", *PEER_VARIANTS)}  # fmt: skip
         for r in peer:
             assert (r.labels, r.seeds, r.teacher, r.aligned_crops) == (base.labels, base.seeds, base.teacher, True)
