@@ -36,6 +36,7 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
         SESSION_COOKIE_SAMESITE="Lax",
         SESSION_COOKIE_SECURE=settings.secure_cookies,
         SESSION_COOKIE_NAME="preflab_session",
+        SESSION_REFRESH_EACH_REQUEST=False,  # auth.SESSION_REFRESH_S bounds how stale the expiry gets
         PERMANENT_SESSION_LIFETIME=timedelta(hours=settings.session_hours),
         MAX_CONTENT_LENGTH=settings.max_request_bytes,
         MAX_FORM_MEMORY_SIZE=settings.max_request_bytes,

@@ -13,7 +13,7 @@ import hashlib
 import hmac
 from datetime import datetime, timedelta
 
-from sqlalchemy import and_, bindparam, exists, or_, select, true, update
+from sqlalchemy import and_, bindparam, exists, insert, or_, select, true, update
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session
 
@@ -169,8 +169,8 @@ def submit_label(
         raise QueueError(400, f"choice must be one of {', '.join(CHOICES)}")
     # The common case in one statement: an ordinary ready pair I hold, in time, with a label still wanted,
     # and my account not paused. Anything else is told apart below, where nothing has been written yet.
-    shown_at = session.execute(_ANSWER, {"pair_id": pair_id, "me": annotator_id, "now": now},
-                               execution_options={"synchronize_session": False}).first()  # fmt: skip
+    # On the connection: no ORM object is touched, so the ORM's bulk-UPDATE handling is only overhead.
+    shown_at = session.connection().execute(_ANSWER, {"pair_id": pair_id, "me": annotator_id, "now": now}).first()
     if shown_at is not None:
         server_ms = max(0, int((now - aware(shown_at[0])).total_seconds() * 1000)) if shown_at[0] else None
         return _insert_label(session, pair_id, annotator_id, choice, now, _clamp_ms(server_ms, client_ms), swapped)
@@ -209,6 +209,9 @@ def submit_label(
     return _insert_label(session, pair_id, annotator_id, choice, now, response_ms, swapped)
 
 
+_INSERT_LABEL = insert(Label.__table__).returning(Label.__table__.c.id)
+
+
 def _insert_label(session: Session, pair_id: str, annotator_id: int, choice: str, now: datetime,
                   response_ms: int | None, swapped: bool) -> Label:  # fmt: skip
     label = Label(
@@ -220,9 +223,10 @@ def _insert_label(session: Session, pair_id: str, annotator_id: int, choice: str
         response_ms=response_ms,
         swapped=swapped,
     )
-    session.add(label)
+    # One Core INSERT on the request's connection, not the ORM's unit of work: nothing else in the request
+    # reads the label back through the session, and the flush machinery was a tenth of the answer's CPU.
     try:
-        session.flush()
+        label.id = session.connection().execute(_INSERT_LABEL, label.model_dump(exclude={"id"})).scalar_one()
     except IntegrityError as exc:  # a concurrent double submit lost the race on the UNIQUE key
         raise QueueError(409, "you already labeled this pair") from exc
     return label

@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import hmac
 import secrets
+import time
 import unicodedata
 from urllib.parse import unquote, urlsplit
 
@@ -31,6 +32,10 @@ ALLOW_ANONYMOUS = {"auth.login", "healthz", "static"}
 #: All a logged-in account may reach while its printed one-time password is unchanged (RELIABILITY 35).
 BEFORE_PASSWORD_CHANGE = {"auth.change_password", "auth.logout", "auth.login", "healthz", "static"}
 UNSAFE_METHODS = {"POST", "PUT", "PATCH", "DELETE"}
+#: A logged-in session's cookie is signed again (its expiry moved on) at most this often, not on every
+#: response (``SESSION_REFRESH_EACH_REQUEST`` is off): signing was ~5 % of an answered pair's CPU. The
+#: price: a session may end up to this much before ``session_hours`` after its last request.
+SESSION_REFRESH_S = 300
 
 
 # ---- the logged-in account ------------------------------------------------------------------
@@ -80,6 +85,8 @@ def guard() -> object | None:
         abort(403, "change your one-time password first (/account/password)")
     if request.method in UNSAFE_METHODS and not _csrf_ok():
         abort(400, "missing or bad CSRF token")
+    if user is not None and (now := int(time.time())) - session.get("t", 0) >= SESSION_REFRESH_S:
+        session["t"] = now  # modified: Flask sends the cookie again, with a new expiry
     return None
 
 

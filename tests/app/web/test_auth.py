@@ -235,3 +235,21 @@ def test_imported_names_cannot_log_in(app, engine, auth_helpers):
     c.get("/login")
     r = c.post("/login", data={"username": "ghost", "password": "", "csrf_token": csrf_of(c)})
     assert r.status_code == 401
+
+
+def test_the_session_cookie_is_signed_again_at_most_every_refresh_interval(client_as):
+    """The cookie is not re-signed on every response (its CPU), but a session in use still slides on."""
+    import time
+
+    from app.web.auth import SESSION_REFRESH_S
+
+    c = client_as("annotator")
+    c.get("/api/me/progress")  # the first request after login stamps the session
+    r = c.get("/api/me/progress")
+    assert r.status_code == 200 and "Set-Cookie" not in r.headers  # fresh: nothing to send
+    with c.session_transaction() as sess:
+        sess["t"] = int(time.time()) - SESSION_REFRESH_S - 1
+    r = c.get("/api/me/progress")
+    cookie = r.headers.get("Set-Cookie", "")
+    assert cookie.startswith("preflab_session=") and "Expires=" in cookie  # re-signed, expiry moved on
+    assert "Set-Cookie" not in c.get("/api/me/progress").headers
