@@ -15,9 +15,11 @@ import hmac
 import secrets
 import time
 import unicodedata
+from dataclasses import dataclass, fields
 from urllib.parse import unquote, urlsplit
 
 from flask import Blueprint, abort, current_app, g, redirect, render_template, request, session, url_for
+from sqlalchemy import bindparam, select
 from sqlmodel import Session
 
 from app.config import Settings
@@ -41,11 +43,30 @@ SESSION_REFRESH_S = 300
 # ---- the logged-in account ------------------------------------------------------------------
 
 
-def current_user() -> Annotator | None:
+@dataclass(frozen=True)
+class Account:
+    """The logged-in account as a request reads it: a snapshot, never written back (changes go through
+    ``app.store.users`` by id). Loaded by one Core SELECT: an ORM load was a sixth of an answer's CPU."""
+
+    id: int
+    name: str
+    role: str
+    session_version: int
+    excluded: bool
+    must_change_password: bool
+    admin: bool
+
+
+_ACCOUNT = select(*(Annotator.__table__.c[f.name] for f in fields(Account))).where(
+    Annotator.__table__.c.id == bindparam("uid"))  # fmt: skip
+
+
+def current_user() -> Account | None:
     """The logged-in account of this request (loaded once), or None."""
     if "user" not in g:
         uid = session.get("uid")
-        user = db.session().get(Annotator, uid) if uid is not None else None
+        row = db.session().connection().execute(_ACCOUNT, {"uid": uid}).first() if uid is not None else None
+        user = Account(*row) if row is not None else None
         # A cookie from before the account's last logout carries an older version: nobody is logged in.
         g.user = user if user is not None and session.get("sv") == user.session_version else None
     return g.user
