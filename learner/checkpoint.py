@@ -76,3 +76,21 @@ def latest_checkpoint(root: str | Path) -> Path | None:
     """The newest complete checkpoint, or None."""
     found = list_checkpoints(root)
     return found[-1] if found else None
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint folder: ``path`` itself, or the newest complete checkpoint inside it (a run's root)."""
+    path = Path(path)
+    if (path / "state.json").is_file() and (path / "nets.pt").is_file():
+        return path
+    found = latest_checkpoint(path)
+    if found is None:
+        raise FileNotFoundError(f"{path} is neither a checkpoint folder nor a folder holding one ({PREFIX}*)")
+    return found
+
+
+def read_nets_and_state(path: str | Path) -> tuple[dict, dict]:
+    """(nets, state) of one checkpoint folder, leaving out its arrays (the replay buffer can be gigabytes)."""
+    path = Path(path)
+    nets = torch.load(path / "nets.pt", map_location="cpu", weights_only=True)
+    return nets, json.loads((path / "state.json").read_text())

@@ -25,7 +25,11 @@ STATE_SPEC = int(
     | mujoco.mjtState.mjSTATE_ACT
     | mujoco.mjtState.mjSTATE_MOCAP_POS
     | mujoco.mjtState.mjSTATE_MOCAP_QUAT
-)
+)  # = 1551; the layout is [time, qpos, qvel, act, mocap_pos, mocap_quat] (docs/pair-files.md)
+#: MuJoCo's own bound on qpos / qvel / qacc (mjMAXVAL): beyond it mj_step resets the simulation.
+MJ_MAXVAL = 1e10
+#: A scene position further than this from the origin (metres) is not a Meta-World table-top scene.
+SCENE_BOUND_M = 10.0
 
 
 @dataclass(frozen=True)
@@ -39,6 +43,10 @@ class EnvInfo:
     # Meta-World's corner camera has its up axis pointing at the floor (xyaxes y = -0.2 -0.2 -1): the image
     # is rotated 180 degrees, not mirrored, so it is turned back by reversing both rows and columns.
     rotate_180: bool = False
+    # What reset() moves in the *model* (not the state): Meta-World places its object and goal by writing
+    # body / site positions, so redrawing a stored state needs them too (the "scene", docs/pair-files.md).
+    scene_bodies: tuple[str, ...] = ()
+    scene_sites: tuple[str, ...] = ()
 
 
 ENVS: dict[str, EnvInfo] = {
@@ -46,10 +54,13 @@ ENVS: dict[str, EnvInfo] = {
     "quadruped_walk": EnvInfo("dmc", ("quadruped", "walk"), 1000, "y"),
     "cheetah_run": EnvInfo("dmc", ("cheetah", "run"), 1000, "side"),
     "cartpole_swingup": EnvInfo("dmc", ("cartpole", "swingup"), 1000, "fixed"),
-    "button-press": EnvInfo("metaworld", "button-press-v3", 500, "corner", rotate_180=True),
-    "window-open": EnvInfo("metaworld", "window-open-v3", 500, "corner", rotate_180=True),
-    "drawer-open": EnvInfo("metaworld", "drawer-open-v3", 500, "corner", rotate_180=True),
-    "door-open": EnvInfo("metaworld", "door-open-v3", 500, "corner", rotate_180=True),
+    "button-press": EnvInfo("metaworld", "button-press-v3", 500, "corner", rotate_180=True, scene_bodies=("box",)),
+    "window-open": EnvInfo("metaworld", "window-open-v3", 500, "corner", rotate_180=True,
+                           scene_bodies=("window",), scene_sites=("goal",)),
+    "drawer-open": EnvInfo("metaworld", "drawer-open-v3", 500, "corner", rotate_180=True,
+                           scene_bodies=("drawer",), scene_sites=("goal",)),
+    "door-open": EnvInfo("metaworld", "door-open-v3", 500, "corner", rotate_180=True,
+                         scene_bodies=("door",), scene_sites=("goal",)),
 }
 ENV_NAMES = tuple(ENVS)
 
@@ -84,6 +95,7 @@ class Env:
         self.info = info
         self.episode_length = info.episode_length
         self._render_data: Any = None
+        self._check_data: Any = None
         self._renderers: dict[tuple, mujoco.Renderer] = {}
         self._t = 0
 
@@ -111,15 +123,92 @@ class Env:
         """Length of ``physics_state()``."""
         return int(mujoco.mj_stateSize(self._model_data()[0], STATE_SPEC))
 
+    def scene(self) -> dict[str, dict[str, list[float]]]:
+        """The model positions reset() chose (``{"body_pos": {name: [x, y, z]}, "site_pos": {...}}``);
+        ``{}`` for envs whose model never changes (dm_control)."""
+        model, _ = self._model_data()
+        out = {}
+        for key, names, get in (("body_pos", self.info.scene_bodies, model.body),
+                                ("site_pos", self.info.scene_sites, model.site)):  # fmt: skip
+            if names:
+                out[key] = {n: [float(v) for v in get(n).pos] for n in names}
+        return out
+
+    def load_scene(self, scene: dict | None) -> None:
+        """Write a stored ``scene()`` into this env's model (so use an env kept for rendering or checks).
+
+        Raises ``ValueError`` naming what is wrong: names other than the env's, not 3 finite numbers,
+        further than ``SCENE_BOUND_M`` from the origin.
+        """
+        scene = {} if scene is None else scene
+        if not isinstance(scene, dict):
+            raise ValueError("scene must be an object")
+        want = {"body_pos": self.info.scene_bodies, "site_pos": self.info.scene_sites}
+        want = {k: v for k, v in want.items() if v}
+        if set(scene) != set(want):
+            raise ValueError(f"scene must hold {sorted(want) or 'nothing'} for {self.name}, not {sorted(scene)}")
+        model, _ = self._model_data()
+        staged = []
+        for key, names in want.items():
+            group = scene[key]
+            if not isinstance(group, dict) or set(group) != set(names):
+                raise ValueError(f"scene.{key} must name exactly {list(names)}")
+            for n in names:
+                try:
+                    pos = np.asarray(group[n], dtype=np.float64)
+                except (TypeError, ValueError):
+                    raise ValueError(f"scene.{key}.{n} must be 3 numbers") from None
+                if pos.shape != (3,) or not np.isfinite(pos).all():
+                    raise ValueError(f"scene.{key}.{n} must be 3 finite numbers")
+                if np.abs(pos).max() > SCENE_BOUND_M:
+                    raise ValueError(f"scene.{key}.{n} lies beyond {SCENE_BOUND_M:g} m of the origin")
+                staged.append(((model.body if key == "body_pos" else model.site)(n), pos))
+        for item, pos in staged:  # all checked first: a bad scene leaves the model as it was
+            item.pos = pos
+
+    def check_state(self, state: np.ndarray) -> str | None:
+        """Why ``state`` (a ``physics_state()`` vector) does not load into this env's simulator, or None.
+
+        It is set on a private MjData and run through ``mj_forward``: wrong length, a qpos / qvel / qacc
+        beyond MuJoCo's ``mjMAXVAL`` (what makes ``mj_step`` reset, and dm_control raise PhysicsError)
+        or non-finite kinematics are refused. (Quaternions are not: MuJoCo normalises them, and Meta-World
+        itself writes the mocap quaternion (1, 0, 1, 0).)
+        """
+        model, _ = self._model_data()
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (self.state_dim,):
+            return f"has {state.size} numbers, {self.name}'s physics state has {self.state_dim}"
+        if not np.isfinite(state).all():
+            return "holds a non-finite number"
+        if self._check_data is None:
+            self._check_data = mujoco.MjData(model)
+        data = self._check_data
+        mujoco.mj_setState(model, data, state, STATE_SPEC)
+        for field, values in (("qpos", data.qpos), ("qvel", data.qvel)):
+            big = np.flatnonzero(np.abs(values) > MJ_MAXVAL)
+            if big.size:
+                return f"{field}[{big[0]}] = {values[big[0]]:g} is beyond MuJoCo's limit {MJ_MAXVAL:g}"
+        mujoco.mj_forward(model, data)
+        if not (np.isfinite(data.qacc).all() and np.isfinite(data.xpos).all()):
+            return "the simulator computes non-finite accelerations or positions from it"
+        big = np.flatnonzero(np.abs(data.qacc) > MJ_MAXVAL)
+        if big.size:
+            return f"the simulator computes qacc[{big[0]}] = {data.qacc[big[0]]:g}, beyond MuJoCo's limit"
+        return None
+
     def render(
-        self, states: np.ndarray, width: int = 256, height: int = 256, options: RenderOptions | None = None
+        self, states: np.ndarray, width: int = 256, height: int = 256, options: RenderOptions | None = None,
+        scene: dict | None = None,
     ) -> np.ndarray:
         """Replay stored physics states off-screen; returns (T, height, width, 3) uint8, top row first.
 
         The live simulation is untouched: states are set on a private MjData, and one renderer per
-        frame size is created once and reused.
+        frame size is created once and reused. ``scene`` (a stored ``scene()``) is loaded into the
+        model first (``load_scene``); without it the model's current scene is drawn.
         """
         opts = options or RenderOptions()
+        if scene is not None:
+            self.load_scene(scene)
         model, _ = self._model_data()
         if self._render_data is None:
             self._render_data = mujoco.MjData(model)

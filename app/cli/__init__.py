@@ -8,6 +8,7 @@ import click
 
 from app.cli.bench import bench_group
 from app.cli.data import COMMANDS as DATA_COMMANDS
+from app.cli.pairs import pairs_group
 from app.runtime.serve import serve_command
 
 
@@ -19,6 +20,7 @@ def cli() -> None:
 
 cli.add_command(bench_group)
 cli.add_command(serve_command)
+cli.add_command(pairs_group)
 for _command in DATA_COMMANDS:
     cli.add_command(_command)
 

@@ -34,6 +34,19 @@ ENV_SPACES: dict[str, tuple[int, int]] = {
     "drawer-open": (39, 4),
     "door-open": (39, 4),
 }
+#: env name -> length of learner.envs' physics state (mj_getState, spec 1551), for a side's optional "states".
+#: A pairs file's states are checked only for shape and finiteness here (no MuJoCo on the request path):
+#: ``preflab pairs check`` loads them into the simulator (learner.pair_files, docs/pair-files.md).
+STATE_DIMS: dict[str, int] = {
+    "walker_walk": 19,
+    "quadruped_walk": 58,
+    "cheetah_run": 19,
+    "cartpole_swingup": 5,
+    "button-press": 28,
+    "window-open": 28,
+    "drawer-open": 28,
+    "door-open": 28,
+}
 
 
 class LineError(ValueError):
@@ -130,6 +143,10 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
             arrays[f"{side}_true_rewards"] = _matrix(seg, "true_rewards", h, -1, side)
         else:
             arrays[f"{side}_true_rewards"] = np.zeros((0,), np.float32)
+        if "states" in seg and env in STATE_DIMS:  # checked, not yet stored (the campaign import will)
+            _matrix(seg, "states", h, STATE_DIMS[env], side)
+        if not isinstance(seg.get("scene", {}), dict):
+            raise LineError(f"{side}.scene must be an object")
     if obj.get("label") not in CHOICES:
         raise LineError(f"label must be one of {', '.join(CHOICES)}")
     if obj.get("source") not in LABEL_SOURCES:

@@ -117,3 +117,59 @@ def test_render_options_change_the_picture(envs):
     plain = env.render(s, 64, 64, RenderOptions(shadows=False, reflections=False))
     fancy = env.render(s, 64, 64, RenderOptions(shadows=True, reflections=True))
     assert np.abs(plain.astype(int) - fancy.astype(int)).sum() > 0
+
+
+MODEL_FIELDS = ("body_pos", "body_quat", "site_pos", "site_quat", "geom_pos", "geom_quat", "geom_size", "geom_rgba",
+                "site_rgba", "body_mass", "cam_pos", "light_pos", "jnt_range", "qpos0", "eq_data")  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_the_scene_is_everything_a_seed_changes_in_the_model(name):
+    """docs/pair-files.md: a state plus the scene redraws a frame; nothing else in the model moves by seed."""
+    a, b = make_env(name, seed=3), make_env(name, seed=11)
+    (ma, _), (mb, _) = a._model_data(), b._model_data()
+    moved = set()
+    for field in MODEL_FIELDS:
+        x, y = getattr(ma, field), getattr(mb, field)
+        if x.size == 0:
+            continue
+        rows = np.flatnonzero(~np.isclose(x, y).reshape(len(x), -1).all(1))
+        kind = {"jnt": "joint", "qpos0": None, "eq": "eq"}.get(field.split("_")[0], field.split("_")[0])
+        moved |= {(field, getattr(ma, kind)(int(r)).name if kind else int(r)) for r in rows}
+    declared = {("body_pos", n) for n in a.info.scene_bodies} | {("site_pos", n) for n in a.info.scene_sites}
+    assert moved == declared
+    if declared:  # and loading one env's scene into the other makes those fields agree
+        b.load_scene(a.scene())
+        np.testing.assert_array_equal(ma.body_pos, mb.body_pos)
+        np.testing.assert_array_equal(ma.site_pos, mb.site_pos)
+    else:
+        assert a.scene() == {}
+    a.close()
+    b.close()
+
+
+@pytest.mark.parametrize("scene,why", [
+    ({}, r"scene must hold \['body_pos'\] for button-press, not \[\]"),
+    ({"body_pos": {"box": [0, 0.8]}}, "scene.body_pos.box must be 3 finite numbers"),
+    ({"body_pos": {"box": [0, "x", 0]}}, "scene.body_pos.box must be 3 numbers"),
+    ({"body_pos": {"box": [0, 0.8, float("nan")]}}, "scene.body_pos.box must be 3 finite numbers"),
+    ({"body_pos": {"box": [0, 0.8, 0.1]}, "site_pos": {"goal": [0, 0, 0]}}, "scene must hold"),
+])  # fmt: skip
+def test_a_bad_scene_is_refused_and_leaves_the_model_alone(envs, scene, why):
+    env = envs("button-press")
+    before = env.scene()
+    with pytest.raises(ValueError, match=why):
+        env.load_scene(scene)
+    assert env.scene() == before
+
+
+def test_check_state_accepts_real_states_and_names_what_will_not_load(envs):
+    env = envs("quadruped_walk")
+    states = _rollout_states(env, 5)
+    assert all(env.check_state(s) is None for s in states)
+    assert env.check_state(states[0][:-1]) == "has 57 numbers, quadruped_walk's physics state has 58"
+    bad = states[0].copy()
+    bad[3] = np.inf
+    assert env.check_state(bad) == "holds a non-finite number"
+    bad[3] = -3e10  # qpos[2], the root's height
+    assert env.check_state(bad) == "qpos[2] = -3e+10 is beyond MuJoCo's limit 1e+10"
