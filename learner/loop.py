@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from learner.beliefs import report_beliefs
 from learner.config import RunConfig, schedule_updates
 from learner.device import resolve_device
 from learner.envs import make_env
@@ -81,10 +82,8 @@ class Learner:
         need = ReplayBuffer.nbytes_for(capacity, self.env.obs_dim, self.env.act_dim, self.env.state_dim)
         avail = memory_available()
         if avail is not None and need > 0.8 * avail:
-            raise MemoryError(
-                f"replay buffer needs {need / 2**30:.1f} GiB for {capacity} steps but only "
-                f"{avail / 2**30:.1f} GiB is available; lower loop.steps or loop.replay_capacity"
-            )
+            raise MemoryError(f"replay buffer needs {need / 2**30:.1f} GiB for {capacity} steps but only "
+                              f"{avail / 2**30:.1f} GiB is available; lower loop.steps or loop.replay_capacity")
         self.buffer = ReplayBuffer(capacity, self.env.obs_dim, self.env.act_dim, self.env.state_dim)
         device = resolve_device(lc.device)
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac, seed=lc.seed, device=device)
@@ -228,12 +227,13 @@ class Learner:
         return self._fitted(fit, self.unfitted, len(args[1]))
 
     def _fitted(self, fit: dict, n_answers: int, n_labels: int) -> dict:
-        """After a fit on ``n_labels`` answers: relabel the buffer, measure held-out accuracy, count; the
-        feedback record's info (its ``labels_used``: the labels this fit saw)."""
+        """After a fit on ``n_labels`` answers: relabel the buffer, measure held-out accuracy, count, tell a
+        belief sink (``learner.beliefs``); the feedback record's info (``labels_used``: the labels it saw)."""
         self.buffer.relabel(self.reward_model.predict)
         held = self.buffer.sample_pairs(self.cfg.loop.eval_pairs, self.cfg.loop.segment_length, self.rng)
         self.last_accuracy = self.reward_model.accuracy(held, self.oracle.label(held))
         self.fits += 1
+        report_beliefs(self)
         self.unfitted = max(0, self.unfitted - n_answers)
         return {**fit, "reward_accuracy": self.last_accuracy, "labels_used": n_labels,
                 "labels_withdrawn": self.labels_withdrawn}

@@ -1,11 +1,15 @@
-"""Metrics sinks: where the learner's records go (a JSONL file headless, SQL rows from the app)."""
+"""Metrics sinks: where the learner's records go (a JSONL file headless, SQL rows from the app).
+
+A sink may also take the reward model's beliefs about the pairs it asked (``BeliefSink.write_beliefs``,
+what the research view draws under each clip); the loop computes them only for a sink that has it.
+"""
 
 from __future__ import annotations
 
 import json
 import math
 from pathlib import Path
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -14,6 +18,25 @@ class MetricsSink(Protocol):
     """Receives one flat record (str → number/str) at a time."""
 
     def write(self, record: dict) -> None: ...
+
+
+class Beliefs(NamedTuple):
+    """What the reward model believes about N pairs after one fit, in the learner's order, on the steps a
+    teacher judges (the centre H of each stored segment)."""
+
+    pair_ids: list[str]  # the teacher's query id of each pair (a ``Pair`` id under the app)
+    reward_mean: np.ndarray  # (N, 2, H) float32 ensemble-mean r̂ per step, [:, 0] left; the model's scale
+    reward_std: np.ndarray  # (N, 2, H) float32 its std across members
+    p_left: np.ndarray  # (N,) float32 ensemble-mean P[left ≻ right] = mean of σ(R_left − R_right)
+    p_std: np.ndarray  # (N,) float32 std of that P across members (the disagreement query's score)
+    fit: int  # the learner's fit count that made them (1: the first fit)
+    env_step: int
+
+
+class BeliefSink(Protocol):
+    """Takes one fit's ``Beliefs`` (the app stores them per pair; nothing headless needs them)."""
+
+    def write_beliefs(self, beliefs: Beliefs) -> None: ...
 
 
 class NullSink:

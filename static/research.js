@@ -67,7 +67,9 @@ function runRow(run) {
     && act("POST", `/api/runs/${run.run_id}/stop`));
   start.disabled = !["created", "stopped", "failed"].includes(run.status); // what the server allows (runs.TRANSITIONS)
   stop.disabled = !["created", "running"].includes(run.status);
-  actions.append(start, stop, button("Plot", () => selectRun(run.run_id)));
+  const review = button("Review", () => location.assign(`/research/review?run=${encodeURIComponent(run.run_id)}`));
+  review.title = "Its labels with what the reward model believes about each (disagreement, spread, per-step reward)";
+  actions.append(start, stop, button("Plot", () => selectRun(run.run_id)), review);
   tr.append(cell(run.run_id), cell(run.env), cell(run.method), tdTeacher, status,
     cell(`${run.labels_used} / ${run.budget}` + (run.labels_withdrawn ? ` (${run.labels_withdrawn} withdrawn)` : "")),
     cell(run.env_steps.toLocaleString()), actions);

@@ -45,6 +45,8 @@ def _first_admin(conn: Connection) -> None:
 STEPS: list[tuple[int, str, Callable[[Connection], None]]] = [
     (1, "first release: tables created by the additive step", lambda conn: None),
     (2, "third release: the oldest researcher is the admin (may create researchers)", _first_admin),
+    (3, "issue 26: the learner's beliefs per pair (table pair_beliefs) and ix_pairs_run_gold_id, both made by the "
+        "additive step", lambda conn: None),
 ]
 
 

@@ -4,7 +4,8 @@ Ids of runs and pairs are strings.
 
 Other parts rely on these names: the human teacher writes ``Pair`` rows and reads ``Label`` rows, the
 render worker fills the ``render_*`` and ``*_clip`` fields, the learner's metrics sink inserts
-``Metric`` rows and its STRAPPER step writes ``PseudoLabelRound`` / ``PseudoLabel`` rows.
+``Metric`` rows and its STRAPPER step writes ``PseudoLabelRound`` / ``PseudoLabel`` rows; after each fit it
+writes ``PairBelief`` rows (``app.store.beliefs``), which only researchers' routes read.
 """
 
 from __future__ import annotations
@@ -104,6 +105,9 @@ class Pair(SQLModel, table=True):
         Index("ix_pairs_queue", "render_status", "created_at", "id"),  # walk the queue in order, stop early
         Index("ix_pairs_reserved", "reserved_by", "reserved_until"),  # "my live reservation" lookups
         Index("ix_pairs_gold", "run_id", "gold_answer"),  # a run's gold pairs among its many others
+        # A run's ordinary pairs by id without reading their rows (a payload of ~25 kB sits between a row's
+        # first columns and its last): the review of labels joins 10,000 of them (app.store.review).
+        Index("ix_pairs_run_gold_id", "run_id", "gold_answer", "id"),
         # Only pairs still wanting labels: the queue's walk and "has this run work" skip the answered
         # ones instead of stepping over each of them on every request (that walk grew with every label).
         # Covering the queue's pick, so SQLite's planner (no statistics) prefers it to ix_pairs_queue.
@@ -257,6 +261,30 @@ class PseudoLabel(SQLModel, table=True):
     segment_ref: str  # buffer indices of the two segments, e.g. "1200:4050"
     prob_left: float
     passed: bool = False
+
+
+class PairBelief(SQLModel, table=True):
+    """What the reward model believed about a pair after one fit (``learner.metrics.Beliefs``), in the
+    learner's order: P[left ≻ right] and per-step r̂ strips. Versioned by ``fit``; ``app.store.beliefs``
+    keeps a run's newest ``KEEP_FITS`` fits. Researchers only: no annotator route reads this table."""
+
+    __tablename__ = "pair_beliefs"
+    __table_args__ = (
+        UniqueConstraint("pair_id", "fit", name="uq_pair_beliefs_pair_fit"),  # also the review's join
+        Index("ix_pair_beliefs_run_fit", "run_id", "fit"),  # a run's newest fit; pruning
+    )
+
+    id: int | None = Field(default=None, primary_key=True)
+    run_id: str = Field(foreign_key="runs.id")
+    pair_id: str = Field(foreign_key="pairs.id")
+    fit: int  # the learner's fit count that made it (1: the first fit); higher is newer
+    env_step: int
+    p_left: float  # ensemble-mean P[left ≻ right] over the judged steps
+    p_std: float  # its std across members (ensemble spread)
+    steps: int  # H, the strips' length
+    strips: bytes = Field(sa_column=Column(LargeBinary, nullable=False))
+    """float16 ``(4, H)``: left mean, left std, right mean, right std of r̂ per step (``beliefs.encode_strips``)."""
+    created_at: datetime = Field(default_factory=utcnow)
 
 
 class LearnerLease(SQLModel, table=True):

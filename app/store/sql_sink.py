@@ -11,6 +11,9 @@ Records (``learner.metrics.MetricsSink``) and what each writes, in one short tra
 - ``withdrawn`` -> ``Run.labels_used`` and ``Run.labels_withdrawn`` (answers of an excluded annotator the
   learner had already been given and has now dropped, RELIABILITY 30).
 
+Beside records, ``write_beliefs`` (``learner.metrics.BeliefSink``) stores a fit's beliefs per pair
+(``app.store.beliefs``: ``PairBelief`` rows, the newest fits kept).
+
 Any record carrying ``outstanding`` updates ``waiting_labels``. Values are plain numbers: NaN becomes
 NULL. The sink never raises on a busy database for long: ``db.transact`` retries "database is locked".
 """
@@ -25,8 +28,10 @@ from sqlalchemy import Engine, func, select, update
 from sqlmodel import Session
 
 from app.config import utcnow
+from app.store import beliefs as belief_rows
 from app.store.engine import transact
 from app.store.models import Metric, PseudoLabelRound, Run
+from learner.metrics import Beliefs
 
 DEFAULT_THRESHOLD = 0.99  # learner.semi's default τ when a record does not say
 
@@ -57,6 +62,10 @@ class SQLSink:
     def write(self, record: dict) -> None:
         """Store one record (see the module docstring)."""
         transact(self.engine, self._write, dict(record), self.clock())
+
+    def write_beliefs(self, beliefs: Beliefs) -> None:
+        """Store one fit's beliefs about the run's pairs (``app.store.beliefs.write_beliefs``)."""
+        transact(self.engine, belief_rows.write_beliefs, self.run_id, beliefs, self.clock())
 
     def progress(
         self,

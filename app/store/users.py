@@ -1,4 +1,5 @@
-"""Accounts: creating one with a random password (only its hash stored), checking a login, excluding one."""
+"""Accounts: creating one with a random password (only its hash stored), checking a login, excluding one
+(or one of its answers)."""
 
 from __future__ import annotations
 
@@ -90,14 +91,38 @@ def set_excluded(s: Session, name: str, excluded: bool) -> dict:
             .join(Pair, Pair.id == Label.pair_id)
             .where(Label.annotator_id == user.id, Label.excluded.is_(False), Pair.gold_answer.is_(None))
         ).scalars().all()  # fmt: skip
-        for label in labels:
-            label.excluded = True
-            s.add(label)
-            reopened += s.exec(
-                update(Pair).where(Pair.id == label.pair_id, Pair.labels_count > 0)
-                .values(labels_count=Pair.labels_count - 1)
-            ).rowcount  # fmt: skip
+        reopened = sum(_set_aside(s, label) for label in labels)
         flagged = len(labels)
         s.exec(update(Pair).where(Pair.reserved_by == user.id).values(reserved_by=None, reserved_until=None))
     s.flush()
     return {"name": name, "excluded": excluded, "labels_flagged": flagged, "pairs_reopened": reopened}
+
+
+def _set_aside(s: Session, label: Label) -> bool:
+    """Flag one answer excluded (kept in SQL, ``excluded`` in the export, never given to a learner again;
+    one already delivered is withdrawn by ``SQLTeacher.withdrawn``) and give its pair back to the queue, so
+    someone else answers it; returns whether the pair was reopened."""
+    label.excluded = True
+    s.add(label)
+    return s.exec(
+        update(Pair).where(Pair.id == label.pair_id, Pair.labels_count > 0)
+        .values(labels_count=Pair.labels_count - 1)
+    ).rowcount == 1  # fmt: skip
+
+
+def exclude_label(s: Session, label_id: int) -> dict:
+    """Exclude one person's answer, as excluding its annotator excludes each of theirs (``set_excluded``),
+    their other answers untouched. LookupError for an unknown label; ValueError for an oracle's answer (an
+    oracle pair is never asked again, so its learner would wait for ever) or an answer on a gold pair
+    (those only measure annotators and never reach a learner). Excluding an excluded answer changes nothing."""
+    label = s.get(Label, label_id)
+    if label is None:
+        raise LookupError(f"no label {label_id}")
+    if label.source != "human":
+        raise ValueError("only a person's answer can be excluded; an oracle answer is the run's teacher")
+    pair = s.get(Pair, label.pair_id)
+    if pair is not None and pair.gold_answer is not None:
+        raise ValueError("answers on gold pairs never reach the learner; exclude the annotator instead")
+    reopened = False if label.excluded else _set_aside(s, label)
+    s.flush()
+    return {"label_id": label_id, "pair_id": label.pair_id, "excluded": True, "pair_reopened": reopened}

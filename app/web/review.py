@@ -1,0 +1,85 @@
+"""Blueprint: the research view — what the reward model believes about each pair, and the review of labels.
+
+Researchers only (every route, as ``app.web.research``): the per-step reward strips and P of a pair
+(``app.store.beliefs.pair_view``), one page of a run's answers sorted by model–person disagreement or
+ensemble spread (``app.store.review``), and excluding one answer (``app.store.users.exclude_label``). Making
+a pair gold from a row is ``POST /api/runs/<run_id>/gold`` of the research blueprint.
+"""
+
+from __future__ import annotations
+
+from flask import Blueprint, abort, jsonify, render_template, request
+from sqlalchemy import select
+
+from app.store import beliefs, db, review, runs, users
+from app.store.models import Annotator
+from app.web import auth
+from app.web.inputs import int_arg
+
+bp = Blueprint("review", __name__)
+
+
+@bp.before_request
+@auth.role_required("researcher")
+def _researchers_only():
+    """Every route of this blueprint is for researchers (the login guard already ran)."""
+    return None
+
+
+@bp.get("/research/review")
+def review_page():
+    """The review page of a run's labels (``?run=<id>``; default: the newest run)."""
+    all_runs = runs.list_runs(db.session())
+    run_id = request.args.get("run") or (all_runs[0].id if all_runs else "")
+    return render_template("research/review.html", user=auth.current_user(), run_id=run_id,
+                           run_ids=[r.id for r in all_runs], sorts=review.SORTS)  # fmt: skip
+
+
+@bp.get("/research/pairs/<pair_id>")
+def pair_page(pair_id: str):
+    """One pair's clips with the model's per-step reward under each and every answer given on it."""
+    return render_template("research/pair.html", user=auth.current_user(), pair_id=pair_id)
+
+
+@bp.get("/api/review/<run_id>")
+def review_rows(run_id: str):
+    """One page of the run's answers: ``?sort=disagreement|spread|p_left|annotator|created&order=desc|asc
+    &annotator=<name|oracle>&gold=any|yes|no&page=N&per_page=M``."""
+    order = request.args.get("order", "desc")
+    if order not in ("asc", "desc"):
+        abort(400, "order must be asc or desc")
+    try:
+        rq = review.ReviewQuery(
+            run_id, request.args.get("sort", "disagreement"), order == "desc", request.args.get("annotator") or None,
+            request.args.get("gold", "any"), int_arg("page", 1, 1_000_000, 1),
+            int_arg("per_page", 1, review.MAX_PER_PAGE, 50),
+        )  # fmt: skip
+    except ValueError as exc:
+        abort(400, str(exc))
+    sess = db.session()
+    return jsonify({**review.review(sess, rq), "annotators": review.annotators_of(sess, run_id)})
+
+
+@bp.get("/api/review/pairs/<pair_id>")
+def pair_beliefs(pair_id: str):
+    """The pair view's data (``app.store.beliefs.pair_view``) with the clips' researcher URLs."""
+    sess = db.session()
+    names = dict(sess.exec(select(Annotator.id, Annotator.name)).all())
+    view = beliefs.pair_view(sess, pair_id, names)
+    if view is None:
+        abort(404, "no such pair")
+    for side in ("left", "right"):
+        name = view.pop(f"{side}_clip")
+        view[f"{side}_url"] = f"/media/{name}" if name else None
+    return jsonify(view)
+
+
+@bp.post("/api/labels/<int:label_id>/exclude")
+def exclude_label(label_id: int):
+    """Exclude one answer: kept and flagged, its pair reopened, the learner told if it had it."""
+    try:
+        return jsonify(db.write(users.exclude_label, label_id))
+    except LookupError as exc:
+        abort(404, str(exc))
+    except ValueError as exc:
+        abort(409, str(exc))

@@ -1,0 +1,134 @@
+"""The research view over HTTP (app/web/review.py): researchers see strips, P and the review; no annotator route
+returns a strip, a P or a pseudo-label."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+from sqlmodel import Session
+
+from app.store.models import Label, PseudoLabel, PseudoLabelRound
+from app.store.sql_sink import SQLSink
+from app.web.media import clip_token
+from learner.metrics import Beliefs
+from tests.app.conftest import H, account_id, shown_choice
+
+#: Values planted in the beliefs and pseudo-labels: none of them may reach an annotator.
+P_LEFT, P_STD, STRIP, PSEUDO_P, PSEUDO_ACC = 0.8642, 0.0731, 0.3701, 0.9876, 0.4321
+MARKERS = ("p_left", "p_std", "p_shown", "strip", "belief", "_mean", "_std", "pseudo", "disagreement",
+           "true_reward", "0.864", "0.073", "0.370", "0.987", "0.432")  # fmt: skip
+
+
+def plant(engine, ids: list[str], run_id: str = "run1") -> None:
+    """Beliefs of fit 1 about ``ids`` and one pseudo-label round, as the learner's sink writes them."""
+    n = len(ids)
+    SQLSink(engine, run_id).write_beliefs(Beliefs(
+        ids, np.full((n, 2, H), STRIP, np.float32), np.full((n, 2, H), STRIP, np.float32),
+        np.full(n, P_LEFT, np.float32), np.full(n, P_STD, np.float32), fit=1, env_step=900))  # fmt: skip
+    with Session(engine) as s:
+        rnd = PseudoLabelRound(run_id=run_id, round=1, n_candidates=10, n_passed=3, threshold=0.9, accuracy=PSEUDO_ACC)
+        s.add(rnd)
+        s.flush()
+        s.add(PseudoLabel(round_id=rnd.id, segment_ref="1:2", prob_left=PSEUDO_P, passed=True))
+        s.commit()
+
+
+def _path(rule, values: dict[str, str]) -> str:
+    return re.sub(r"<(?:[^:>]+:)?([^>]+)>", lambda m: values.get(m.group(1), "x"), rule.rule)
+
+
+def test_no_annotator_route_returns_a_strip_a_p_or_a_pseudo_label(app, client_as, add_pairs, engine, send):
+    ids = add_pairs(3)
+    plant(engine, ids)
+    c = client_as("annotator")
+    assert c.get("/api/pairs/next").status_code == 200  # one pair held: label, undo and history have content
+    mine = [r for r in app.url_map.iter_rules() if not r.endpoint.startswith(("research.", "review."))]
+    uid = account_id(app, c.account.name)
+    values = {"pair_id": ids[0], "filename": "label.js", "name": "a.mp4",
+              "token": clip_token("test-secret", uid, ids[0], "a", "mp4")}  # fmt: skip
+    # An answer first (so history has it), taking it back and logging out last; every other route between.
+    first, last = ["annotate.next_pair", "annotate.label"], ["annotate.undo", "annotate.release_mine", "auth.logout"]
+    checked = set()
+    for rule in sorted(mine, key=lambda r: (r.endpoint in last, (first + last).index(r.endpoint)
+                                            if r.endpoint in first + last else 9, r.rule)):  # fmt: skip
+        for method in sorted(rule.methods - {"HEAD", "OPTIONS"}):
+            path = _path(rule, values)
+            if rule.endpoint == "annotate.label":
+                pid = c.get("/api/pairs/next").get_json()["pair_id"]
+                path, body = f"/api/pairs/{pid}/label", {"choice": shown_choice("test-secret", uid, pid, "left")}
+            else:
+                body = {}
+            r = send(c, path, body, method=method.lower())
+            assert r.status_code < 500, (method, path)
+            text = r.get_data(as_text=True) if r.mimetype.startswith(("text/", "application/json")) else ""
+            r.close()  # static files and clips are streamed from open files
+            assert not [m for m in MARKERS if m in text], (method, path)
+            checked.add(rule.endpoint)
+    annotate = {r.endpoint for r in app.url_map.iter_rules() if r.endpoint.startswith("annotate.")}
+    assert annotate <= checked and len(annotate) >= 8
+
+
+@pytest.mark.parametrize("path", ["/research/review", "/research/pairs/run1-p0001", "/api/review/run1",
+                                  "/api/review/pairs/run1-p0001"])  # fmt: skip
+def test_the_research_view_is_for_researchers_only(client_as, add_pairs, engine, path):
+    ids = add_pairs(1)
+    plant(engine, ids)
+    r = client_as("annotator").get(path, headers={"Accept": "application/json"})
+    assert r.status_code == 403 and "0.864" not in r.get_data(as_text=True)
+    assert client_as("researcher").get(path).status_code == 200
+
+
+def test_a_researcher_reviews_makes_gold_and_excludes_from_a_row(app, client_as, add_pairs, engine, send, rows):
+    ids = add_pairs(2)
+    ann = client_as("annotator")
+    for _ in ids:
+        pid = ann.get("/api/pairs/next").get_json()["pair_id"]
+        assert send(ann, f"/api/pairs/{pid}/label", {"choice": "left"}).status_code == 201
+    plant(engine, ids)
+    res = client_as("researcher")
+    page = res.get("/api/review/run1?sort=disagreement&per_page=10").get_json()
+    assert page["total"] == 2 and page["annotators"] == [ann.account.name] and page["fit"] == 1
+    row = page["rows"][0]
+    y = {"left": 1.0, "right": 0.0}[row["choice"]]
+    assert row["p_left"] == pytest.approx(P_LEFT, abs=1e-4)
+    assert row["disagreement"] == pytest.approx(abs(P_LEFT - y), abs=1e-4)
+    assert row["pressed"] == "left" and row["choice"] == ("right" if row["swapped"] else "left")
+    view = res.get(f"/api/review/pairs/{row['pair_id']}").get_json()
+    assert view["left_url"] == "/media/a.mp4" and view["belief"]["left_mean"] == [pytest.approx(STRIP, abs=1e-3)] * H
+    assert len(view["true_reward"]["right"]) == H and view["labels"][0]["pressed"] == "left"
+    # Make gold with that answer (the dashboard's route), then exclude that one answer.
+    made = send(res, "/api/runs/run1/gold", {"pair_id": row["pair_id"], "answer": row["choice"]})
+    assert made.status_code == 201
+    gold = res.get("/api/review/run1?gold=yes").get_json()
+    assert [r["pair_id"] for r in gold["rows"]] == [row["pair_id"]] and gold["rows"][0]["gold_answer"] == row["choice"]
+    out = send(res, f"/api/labels/{row['label_id']}/exclude")
+    assert out.status_code == 200 and out.get_json()["pair_reopened"] is True
+    assert rows(Label, Label.excluded.is_(True)) == 1
+    again = res.get("/api/review/run1").get_json()["rows"]
+    assert next(r for r in again if r["label_id"] == row["label_id"])["excluded"] is True
+    assert send(res, "/api/labels/999999/exclude").status_code == 404
+    assert send(res, f"/api/labels/{row['label_id']}/exclude", csrf=False).status_code == 400
+    with Session(engine) as s:
+        oracle = Label(pair_id=ids[1], annotator_id=None, source="oracle", oracle_spec="x", choice="left")
+        s.add(oracle)
+        s.commit()
+        oid = s.exec(select(Label.id).where(Label.source == "oracle")).scalar_one()
+    assert send(res, f"/api/labels/{oid}/exclude").status_code == 409
+
+
+@pytest.mark.parametrize("query", ["sort=nope", "order=up", "gold=maybe", "page=0", "per_page=500", "page=x"])
+def test_bad_review_queries_are_400(client_as, add_pairs, query):
+    add_pairs(1)
+    assert client_as("researcher").get(f"/api/review/run1?{query}").status_code == 400
+
+
+def test_pages_carry_their_scripts_and_unknown_pairs_are_404(client_as, add_pairs):
+    add_pairs(1)
+    res = client_as("researcher")
+    assert b"review.js" in res.get("/research/review?run=run1").data
+    assert b"pair.js" in res.get("/research/pairs/run1-p0001").data
+    assert res.get("/api/review/pairs/nope").status_code == 404
+    assert res.get("/api/review/nope").get_json()["total"] == 0

@@ -1,0 +1,191 @@
+"""The research view in a real Chromium (issue 26): the review of labels sorted by disagreement puts a planted
+wrong answer first, the model's per-step reward under both clips follows the shared playhead, make-gold and
+exclude from a row take effect; a 1280×800 screenshot goes to docs/screenshots/research_view/."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+from sqlmodel import Session
+
+from app import create_app
+from app.config import Settings
+from app.store import db
+from app.store.models import Annotator, Pair, Run
+from app.store.payload import encode_payload
+from app.store.queries import SWAP_CHOICE, claim_next, shown_swapped, submit_label
+from app.store.sql_sink import SQLSink
+from app.store.users import create_user
+from tests.e2e.test_label_flow import CHROMIUM_ARGS, FPS, walker_segments
+
+pytestmark = pytest.mark.slow
+
+SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots" / "research_view"
+N_POOL, N_SHOWN = 24, 4  # pairs the reward model is fitted on; of them, rendered and answered by a person
+
+
+def _batch(segs):
+    from learner.types import PairBatch, SegmentBatch
+
+    def side(ss):
+        return SegmentBatch(np.stack([s["obs"] for s in ss]).astype(np.float32),
+                            np.stack([s["actions"] for s in ss]).astype(np.float32),
+                            np.stack([s["true_rewards"] for s in ss]).astype(np.float32),
+                            np.arange(len(ss), dtype=np.int64))  # fmt: skip
+
+    return PairBatch(side(segs[0::2]), side(segs[1::2]))
+
+
+@pytest.fixture
+def research_server(tmp_path):
+    """Four rendered walker pairs of run e2e, answered by ``ann`` (the clearest one the wrong way); the reward
+    model fitted on the oracle's labels of 24 pairs (those four among them) and its beliefs stored by the
+    learner's SQL sink; a waitress server."""
+    from waitress import create_server
+
+    from app.render.worker import run_worker
+    from learner.beliefs import pair_beliefs
+    from learner.config import RewardConfig, SemiConfig
+    from learner.metrics import Beliefs
+    from learner.reward_model import RewardEnsemble
+    from learner.semi import train_reward
+    from learner.teachers import ScriptedTeacher, TeacherConfig
+
+    settings = Settings(instance_path=tmp_path / "instance", secret_key="e2e", undo_seconds=4)
+    app = create_app(settings)
+    engine = db.make_engine(settings.resolved().database_url)
+    res_password = db.transact(engine, create_user, "res", "researcher")
+    db.transact(engine, create_user, "ann", "annotator")
+    segs = walker_segments(2 * N_POOL)
+    pairs = _batch(segs)
+    y = ScriptedTeacher(TeacherConfig(), seed=0).label(pairs)
+    model = RewardEnsemble(pairs.left.obs.shape[2], pairs.left.actions.shape[2],
+                           RewardConfig(reward_hidden_dim=64, reward_hidden_depth=2), seed=0)  # fmt: skip
+    train_reward("pebble", model, pairs, y, None, SemiConfig(), np.random.default_rng(0), updates=400)
+    now = datetime.now(timezone.utc) - timedelta(minutes=5)
+    ids = [f"e2e-{i}" for i in range(N_SHOWN)]
+    with Session(engine) as s:
+        s.add(Run(id="e2e", env="walker_walk", method="pebble", status="running", budget=10, gold_first=0))
+        s.flush()
+        for i, pid in enumerate(ids):
+            arrays = {f"{side}_{k}": v for side, seg in (("left", segs[2 * i]), ("right", segs[2 * i + 1]))
+                      for k, v in seg.items()}  # fmt: skip
+            s.add(Pair(id=pid, run_id="e2e", env="walker_walk", segment_length=50, payload=encode_payload(arrays),
+                       render_status="pending", fps=FPS, created_at=now + timedelta(seconds=i)))  # fmt: skip
+        s.commit()
+    assert run_worker(str(engine.url), app.config["PREFLAB"].media_dir, max_pairs=N_SHOWN) == N_SHOWN
+    gap = np.abs(pairs.left.true_rewards.sum(1) - pairs.right.true_rewards.sum(1))[:N_SHOWN]
+    planted = ids[int(np.argmax(gap))]
+    with Session(engine) as s:
+        uid = s.exec(select(Annotator.id).where(Annotator.name == "ann")).scalar_one()
+    for _ in ids:  # ann presses the side showing the oracle's answer, except on the planted pair
+        pair = db.transact(engine, claim_next, uid, now, 300)
+        truth = "left" if y[ids.index(pair.id)] == 1.0 else "right"
+        answer = SWAP_CHOICE[truth] if pair.id == planted else truth
+        swapped = shown_swapped("e2e", uid, pair.id)
+        db.transact(engine, submit_label, pair.id, uid, SWAP_CHOICE[answer] if swapped else answer, now, None, swapped)
+    SQLSink(engine, "e2e").write_beliefs(Beliefs(ids, *pair_beliefs(model, pairs.take(np.arange(N_SHOWN))),
+                                                 fit=3, env_step=12_000))  # fmt: skip
+    srv = create_server(app, host="127.0.0.1", port=0, threads=4)
+    thread = threading.Thread(target=srv.run, daemon=True)
+    thread.start()
+    yield {"url": f"http://127.0.0.1:{srv.effective_port}", "password": res_password, "db": engine.url.database,
+           "planted": planted, "ids": ids}  # fmt: skip
+    srv.close()
+    engine.dispose()
+    app.extensions["preflab.engine"].dispose()
+
+
+CURSORS_JS = """() => {
+  const view = document.getElementById('pair-view');
+  const vids = [...view.querySelectorAll('video')];
+  const strips = [...view.querySelectorAll('svg.strip')];
+  return {t: vids.map(v => v.currentTime), ready: vids.map(v => v.readyState), paused: vids.map(v => v.paused),
+          steps: strips.map(s => Number(s.dataset.step)), kinds: strips.map(s => s.dataset.kind),
+          x: strips.map(s => Number(s.querySelector('.cursor').getAttribute('x1'))),
+          sides: strips.map(s => s.closest('figure').dataset.side)};
+}"""
+
+
+def test_review_strips_follow_the_playhead_and_rows_act(research_server):
+    from playwright.sync_api import sync_playwright
+
+    srv = research_server
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        errors: list[str] = []
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(srv["url"] + "/login?next=/research/review%3Frun%3De2e")
+        page.fill("input[name=username]", "res")
+        page.fill("input[name=password]", srv["password"])
+        page.click("button[type=submit]")
+        page.wait_for_function("() => document.querySelectorAll('#review-table tbody tr').length === 4")
+        first = page.locator("#review-table tbody tr").first
+        assert first.get_attribute("data-pair-id") == srv["planted"]  # the wrong answer comes first
+        dis = [float(t) for t in page.locator("#review-table td.disagreement").all_inner_texts()]
+        assert dis == sorted(dis, reverse=True) and dis[0] > 0.5 > dis[1], dis
+        # The first row's pair plays below the table: both clips, two strips under each, cursors in step.
+        page.wait_for_function("() => document.querySelectorAll('#pair-view svg.strip').length === 4"
+                               " && [...document.querySelectorAll('#pair-view video')].every("
+                               "v => v.readyState >= 2 && v.currentTime > 0.3)", timeout=20_000)  # fmt: skip
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(SHOTS / "review_table_1280x800.png"))  # the rows, the worst answer first
+        page.evaluate("() => window.scrollTo(0, document.getElementById('pair-title').offsetTop - 8)")
+        steps_seen = set()
+        for i in range(4):  # paused at three points of play, then scrubbed to 90 %: every cursor at the playhead
+            toggle = page.locator("#pair-view .transport button")
+            if i < 3:
+                toggle.click()  # Pause
+            else:
+                page.evaluate("() => { const s = document.querySelector('#pair-view input[type=range]');"
+                              " s.value = '900'; s.dispatchEvent(new Event('input')); }")  # fmt: skip
+            page.wait_for_timeout(300)  # frames for the cursor (and the right clip) to follow the paused playhead
+            state = page.evaluate(CURSORS_JS)
+            step = min(49, int(state["t"][0] * FPS))
+            assert all(state["paused"]) and abs(state["t"][0] - state["t"][1]) <= 1.0 / FPS + 1e-3, state
+            assert state["sides"] == ["left", "left", "right", "right"] and state["kinds"] == ["learned", "true"] * 2
+            assert all(abs(s - step) <= 1 for s in state["steps"]), state  # every strip at the playhead's step
+            assert max(state["x"]) - min(state["x"]) < 1e-6, state
+            steps_seen.add(state["steps"][0])
+            if i == 0:
+                page.screenshot(path=str(SHOTS / "review_pair_1280x800.png"))  # the first row's pair, paused
+            if i < 2:
+                toggle.click()  # Play on
+                page.wait_for_timeout(400)
+        assert len(steps_seen) >= 3 and max(steps_seen) >= 43, steps_seen  # it moved; the scrub reached 90 %
+        belief = page.inner_text("#pair-view .belief")
+        answers = page.inner_text("#pair-view .answers-list")
+        # Make the planted pair gold with its (wrong) answer, then exclude that answer: both take effect.
+        with page.expect_response(lambda r: r.url.endswith("/api/runs/e2e/gold")) as resp:
+            first.locator("button", has_text="Gold:").click()
+        assert resp.value.status == 201
+        page.wait_for_function("() => document.getElementById('review-status').textContent.includes('gold')")
+        row = page.locator(f"#review-table tbody tr[data-pair-id='{srv['planted']}']")
+        with page.expect_response(lambda r: r.url.endswith("/exclude")) as resp:
+            row.locator("button", has_text="Exclude").click()
+        assert resp.value.status == 200
+        page.wait_for_function("() => document.querySelector('#review-table tbody tr.excluded') !== null")
+        # The row's link: the same pair on a page of its own (static/pair.js), the excluded answer struck out.
+        row.locator("a").click()
+        page.wait_for_function("() => document.querySelectorAll('#pair-view svg.strip').length === 4"
+                               " && document.querySelector('#pair-view .answers-list li.excluded') !== null")
+        own = page.inner_text("#pair-view .belief")
+        browser.close()
+    assert own.startswith(belief) and "gold answer" in own, (own, belief)  # made gold since
+    assert not errors, errors
+    assert belief.startswith("Model (fit 3, env step 12,000): P(left ≻ right) = "), belief
+    assert "ann: pressed" in answers and "model P(their left ≻ their right)" in answers, answers
+    con = sqlite3.connect(srv["db"])
+    gold = con.execute("SELECT gold_answer FROM pairs WHERE gold_of = ?", (srv["planted"],)).fetchall()
+    excluded = con.execute("SELECT excluded FROM labels WHERE pair_id = ?", (srv["planted"],)).fetchall()
+    reopened = con.execute("SELECT labels_count FROM pairs WHERE id = ?", (srv["planted"],)).fetchone()
+    con.close()
+    assert len(gold) == 1 and gold[0][0] in ("left", "right") and excluded == [(1,)] and reopened == (0,)
