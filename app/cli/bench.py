@@ -116,7 +116,8 @@ bench_group.add_command(reward_command)
 
 
 @bench_group.command("gpu")
-@click.option("--out", type=click.Path(file_okay=False), required=True, help="Folder: size/, returns/<study>/, gpu.json.")
+@click.option("--out", type=click.Path(file_okay=False), required=True,
+              help="Folder: size/, returns/<study>/, gpu.json.")
 @click.option("--device", default="auto", show_default=True, help="torch device: cuda, cuda:N, auto or cpu.")
 @click.option("--envs", default="button-press,walker_walk", show_default=True, help="Comma-separated envs.")
 @click.option("--part", "parts", default="size,returns", show_default=True, help="size, returns or both.")

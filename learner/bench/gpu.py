@@ -3,7 +3,8 @@
 One command for a machine this project does not have: the ``size`` tier (the paper's reward nets, five
 seeds) and the ``paper-{env}`` return studies (the ``paper`` preset's horizon, budget and nets; every arm,
 five paired seeds), each in one process per seed on ``device``; the command turns MuJoCo rendering off
-(``MUJOCO_GL=disable`` for its workers: nothing here renders, and a GPU box need not have EGL). Both are journaled, so the same command resumes a stopped slice.
+(``MUJOCO_GL=disable`` for its workers: nothing here renders, and a GPU box need not have EGL). Both are
+journaled, so the same command resumes a stopped slice.
 ``tiny`` runs the same path at seconds' scale (the quick pool, 300-step runs) so it is tested on CPUs.
 """
 

@@ -94,7 +94,8 @@ def _converge_runs(env: str) -> list[TierRun]:
     updates, epochs = reward_schedule(ENVS[env].family)
     return [TierRun(f"converge-x{f:g}-alpha0.1-aligned-{env}", env, ("strapper",), (50, 200), FIVE,
                     sets={"pool_seed": 1, "semi_peer_alpha": 0.1, "reward_updates": round(f * updates),
-                          "reward_update_epochs": f * epochs}, aligned_crops=True) for f in CONVERGE_FACTORS]  # fmt: skip
+                          "reward_update_epochs": f * epochs}, aligned_crops=True)
+            for f in CONVERGE_FACTORS]  # fmt: skip
 
 
 #: The peer-term variants of issue 24 (a peer term that cannot outweigh the labels), each on top of Eq. peerloss
@@ -204,8 +205,8 @@ def run_tier(name: str, out: str | Path, runner: Runner | None = None, cache_dir
             continue
         t0 = time.perf_counter()
         rows = run_benchmark(run.env, list(run.labels), list(run.methods), list(run.seeds), out / run.name,
-                             replace(tier_config(run), device=device), teacher=run.teacher, cache_dir=cache_dir, runner=runner,
-                             report_only=report_only, fit_labels=labels or None,
+                             replace(tier_config(run), device=device), teacher=run.teacher, cache_dir=cache_dir,
+                             runner=runner, report_only=report_only, fit_labels=labels or None,
                              baseline=baseline_of(run, name, out))  # fmt: skip
         if report_only:  # the log keeps the wall time of the runs that fitted
             done.append({"name": run.name, "fits": len(rows), "wall_s": round(time.perf_counter() - t0, 1)})
