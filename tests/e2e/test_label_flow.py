@@ -323,7 +323,11 @@ def test_gold_pairs_come_first_and_an_empty_queue_says_why(server, tmp_path):
             page.wait_for_function(f"() => document.getElementById('labeler').dataset.pairId !== '{pid}'"
                                    " || !document.getElementById('empty').hidden")
         page.wait_for_selector("#empty:not([hidden])", timeout=15_000)
-        page.wait_for_function("() => document.getElementById('labeler').dataset.emptyReason")
+        # On a slow machine the first look may still find the last answers inside their undo window ("being
+        # checked"); the page looks again by itself, and what it settles on is what this test is about.
+        page.wait_for_function("() => document.getElementById('labeler').dataset.emptyReason === 'starting'"
+                               " && document.getElementById('empty-why').textContent.startsWith('The learner')",
+                               timeout=30_000)  # fmt: skip
         why = page.inner_text("#empty-why")
         page.wait_for_function("() => document.getElementById('progress').textContent.startsWith('Today: 4')")
         progress = page.inner_text("#progress")

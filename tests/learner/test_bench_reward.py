@@ -390,6 +390,7 @@ def test_committed_journals_keep_their_fingerprint_while_the_peer_knobs_read_the
             if not path.exists():
                 continue
             want = json.loads(path.read_text())  # written before the knobs, or with them (a later report)
+            want.pop("device", None)  # where the fits ran: recorded in config.json, not part of the fingerprint
             knobs = {k: v for k, v in PAPER_PEER.items() if k != "semi_peer_alpha"}
             want["semi"] = {k: v for k, v in want["semi"].items() if k not in knobs or knobs[k] != v}
             assert json.loads(json.dumps(journal_config(family_config(r.env, tier_config(r))))) == want, r.name
