@@ -236,9 +236,16 @@ $("new-run").addEventListener("submit", async (e) => {
   e.preventDefault();
   const f = new FormData(e.target);
   const { status, data } = await api("POST", "/api/runs", { env: f.get("env"), method: f.get("method"), teacher: f.get("teacher"), budget: Number(f.get("budget")) });
-  if (status === 201) selectRun(data.run_id); // the new run is what the settings, plots and export now show
+  // The new run is what the settings, plots and export now show: selected once it is started, so the
+  // runs table is drawn once, from the started state (two loads in flight could land out of order).
   if (status === 201 && e.submitter && e.submitter.value === "start") {
-    await act("POST", `/api/runs/${data.run_id}/start`); // "Create and start": the run needs nothing more
+    await api("POST", `/api/runs/${data.run_id}/start`).then(({ status: s, data: d }) => {
+      $("run-status").textContent = s < 300 ? `Run ${d.run_id}: ${d.status}, teacher ${d.teacher}.` : d.error;
+    }); // "Create and start": the run needs nothing more
+    selectRun(data.run_id); // loads the runs table, now with the run started
+  } else if (status === 201) {
+    $("run-status").textContent = `Run ${data.run_id} created; press Start when ready.`;
+    selectRun(data.run_id);
   } else {
     $("run-status").textContent = status === 201 ? `Run ${data.run_id} created; press Start when ready.` : data.error;
     loadRuns();

@@ -126,8 +126,10 @@ def test_researcher_creates_and_starts_a_run(lab):
     row = res.locator("#runs tbody tr", has_text=lab["run"])
     assert row.get_by_role("button", name="Start").is_disabled() and row.get_by_role("button", name="Stop").is_enabled()
     # The new run is the one the dashboard now shows: its row marked, its settings form, its export.
-    res.locator("#runs tbody tr.selected", has_text=lab["run"]).wait_for()
-    assert res.inner_text("#instruction-run") == lab["run"]
+    run_id = lab["run"]
+    res.wait_for_function(f"() => document.getElementById('instruction-run').textContent === '{run_id}'"
+                          " && document.querySelector('#runs tbody tr.selected')?.textContent"
+                          f".includes('{run_id}')", timeout=30_000)  # fmt: skip  (the table re-renders on polls)
     statuses = {r["run_id"]: r["status"] for r in res.request.get(lab["url"] + "/api/runs").json()}
     assert sorted(statuses.values()) == ["running", "stopped"] and statuses[lab["run"]] == "running", statuses
     res.evaluate("window.scrollTo(0, 0)")
