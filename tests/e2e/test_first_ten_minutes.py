@@ -124,6 +124,8 @@ def test_researcher_creates_and_starts_a_run(lab):
         ENV, "pebble", "human", "running", 30)  # fmt: skip
     res.wait_for_function("() => document.getElementById('run-status').textContent.includes(': running')")
     row = res.locator("#runs tbody tr", has_text=lab["run"])
+    res.wait_for_function(f"() => [...document.querySelectorAll('#runs tbody tr')].some(tr => tr.textContent"
+                          f".includes('{lab['run']}') && tr.textContent.includes('running'))")  # the table's poll
     assert row.get_by_role("button", name="Start").is_disabled() and row.get_by_role("button", name="Stop").is_enabled()
     # The new run is the one the dashboard now shows: its row marked, its settings form, its export.
     run_id = lab["run"]
