@@ -389,8 +389,8 @@ def test_committed_journals_keep_their_fingerprint_while_the_peer_knobs_read_the
             path = root / tier / r.name / "config.json"
             if not path.exists():
                 continue
-            want = json.loads(path.read_text())  # written before the knobs, or with them (a later report)
-            want.pop("device", None)  # where the fits ran: recorded in config.json, not part of the fingerprint
+            want = json.loads(path.read_text())  # before the knobs or with them; its device is not fingerprinted
+            want.pop("device", None)
             knobs = {k: v for k, v in PAPER_PEER.items() if k != "semi_peer_alpha"}
             want["semi"] = {k: v for k, v in want["semi"].items() if k not in knobs or knobs[k] != v}
             assert json.loads(json.dumps(journal_config(family_config(r.env, tier_config(r))))) == want, r.name
