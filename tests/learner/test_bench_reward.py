@@ -4,6 +4,7 @@ import csv
 import gzip
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -377,7 +378,6 @@ def test_a_run_without_pebble_is_reported_against_another_runs_pebble(pool, cach
 
 def test_committed_journals_keep_their_fingerprint_while_the_peer_knobs_read_the_paper():
     # The fingerprint covers journal_config: issue 24's peer knobs count only off their literal values.
-    from pathlib import Path
 
     from learner.bench.reward import family_config, journal_config
     from learner.bench.tiers import TIERS, tier_config
