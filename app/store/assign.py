@@ -18,6 +18,7 @@ from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
 from app.store import gold, queries
+from app.store.handout import Handout, handout
 from app.store.models import Annotator, Label, LetIn, Pair, Run
 
 
@@ -95,7 +96,7 @@ def next_pair(
     exclude: tuple[str, ...] = (),
     seed: str = "",
     undo_s: float = 0,
-) -> tuple[Pair | None, Run | None]:
+) -> tuple[Handout | None, Run | None]:
     """Reserve (or hand out, for gold) the next pair for ``annotator_id`` and return it with its run;
     ``(None, None)`` when there is none for me. Gold answers younger than ``undo_s`` do not count toward
     qualification yet (``gold.qualification``)."""
@@ -106,11 +107,11 @@ def next_pair(
 
 
 def _next(session: Session, annotator_id: int, now: datetime, lease_s: int, exclude: tuple[str, ...], seed: str,
-          undo_s: float, works: list[_RunWork], me: _Me) -> Pair | None:  # fmt: skip
+          undo_s: float, works: list[_RunWork], me: _Me) -> Handout | None:  # fmt: skip
     if me.excluded is None or me.excluded:
         return None
     if me.live_gold is not None:
-        return session.get(Pair, me.live_gold)
+        return handout(session, me.live_gold)
     allowed: list[str] = []
     settled = now - timedelta(seconds=undo_s) if undo_s > 0 else None
     for work in works:
@@ -141,6 +142,6 @@ def _next(session: Session, annotator_id: int, now: datetime, lease_s: int, excl
     if not allowed:
         return None
     if me.held is not None and me.held_run in allowed:
-        return session.get(Pair, me.held)
+        return handout(session, me.held)
     # my live reservation, if any, is of a run I may not label now: look for another of mine
     return queries.claim_next(session, annotator_id, now, lease_s, exclude, tuple(allowed), mine=me.held is not None)

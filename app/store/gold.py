@@ -28,6 +28,7 @@ from sqlalchemy import and_, exists, func, or_, select
 from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
+from app.store.handout import Handout, handout
 from app.store.models import Annotator, GoldServe, Label, LetIn, Pair, Retest, Run
 from app.store.payload import decode_payload
 from learner.names import METAWORLD_ENVS
@@ -330,7 +331,7 @@ def gold_order(seed: str, annotator_id: int, pair_id: str) -> bytes:
 def serve_gold(
     session: Session, annotator_id: int, run_id: str, now: datetime, lease_s: int, exclude: tuple[str, ...] = (),
     seed: str = "",
-) -> Pair | None:
+) -> Handout | None:
     """Hand me a gold pair of ``run_id`` I have not answered (nor labeled the original of), the first in my
     keyed order (``gold_order``)."""
     ids = session.exec(
@@ -338,18 +339,18 @@ def serve_gold(
     ).scalars().all()  # ids only: a run has at most a few hundred gold pairs
     if not ids:
         return None
-    pair = session.get(Pair, min(ids, key=lambda pid: gold_order(seed, annotator_id, pid)))
+    pair_id = min(ids, key=lambda pid: gold_order(seed, annotator_id, pid))
     until = now + timedelta(seconds=lease_s)
     serve = session.exec(
-        select(GoldServe).where(GoldServe.pair_id == pair.id, GoldServe.annotator_id == annotator_id)
+        select(GoldServe).where(GoldServe.pair_id == pair_id, GoldServe.annotator_id == annotator_id)
     ).scalar_one_or_none()
     if serve is None:
-        serve = GoldServe(pair_id=pair.id, annotator_id=annotator_id, shown_at=now, until=until)
+        serve = GoldServe(pair_id=pair_id, annotator_id=annotator_id, shown_at=now, until=until)
     else:
         serve.shown_at, serve.until = now, until
     session.add(serve)
     session.flush()
-    return pair
+    return handout(session, pair_id)
 
 
 def serve_of(session: Session, pair_id: str, annotator_id: int) -> GoldServe | None:

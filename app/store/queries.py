@@ -18,6 +18,8 @@ from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session
 
 from app.store.gold import aware, gold_copy_answered, serve_of
+from app.store.handout import COLUMNS as HANDOUT
+from app.store.handout import Handout, from_row, handout
 from app.store.models import CHOICES, Annotator, GoldServe, Label, Pair
 
 CANDIDATES = 8
@@ -59,7 +61,7 @@ def _claim_statements(postgres: bool, with_runs: bool):
     free pair" in one statement, and "reserve this pair" (``take(pair_id)``), for one dialect and filter."""
     in_runs = Pair.run_id.in_(RUNS) if with_runs else true()
     held = (
-        select(Pair)
+        select(*HANDOUT)
         .where(Pair.reserved_by == ME, Pair.reserved_until >= NOW, Pair.id.not_in(EXCLUDE), in_runs)
         .order_by(Pair.shown_at, Pair.id)
         .limit(1)
@@ -88,7 +90,7 @@ def _claim_statements(postgres: bool, with_runs: bool):
             .values(reserved_by=ME, reserved_until=UNTIL, shown_at=NOW)
         )
 
-    return held, wanted, take(wanted.correlate(None).scalar_subquery()).returning(Pair), take(bindparam("pair_id"))
+    return held, wanted, take(wanted.correlate(None).scalar_subquery()).returning(*HANDOUT), take(bindparam("pair_id"))
 
 
 def claim_next(
@@ -99,7 +101,7 @@ def claim_next(
     exclude: tuple[str, ...] = (),
     runs: tuple[str, ...] | None = None,
     mine: bool = True,
-) -> Pair | None:
+) -> Handout | None:
     """Reserve a ready pair for ``annotator_id`` for ``lease_s`` seconds; my live reservation first.
     ``runs``: only pairs of these runs (``app.store.assign`` passes the runs I am qualified for);
     ``mine=False``: the caller knows I hold no live reservation (it asked in the same transaction)."""
@@ -108,14 +110,14 @@ def claim_next(
     params = {"me": annotator_id, "now": now, "until": now + timedelta(seconds=lease_s), "exclude": list(exclude)}
     if runs is not None:
         params["runs"] = list(runs)
-    if mine and (row := session.exec(held, params=params).first()) is not None:
-        return row[0]
+    conn = session.connection()  # Core on the session's connection: a hand-out is read, never an ORM object
+    if mine and (row := conn.execute(held, params).first()) is not None:
+        return from_row(row)
     # One statement in the common case: pick the first free pair and reserve it, read back by RETURNING.
     # The pick runs inside the UPDATE, in this write transaction (SQLite: BEGIN IMMEDIATE, nobody else
     # writes; PostgreSQL: the row is locked by the pick), so its conditions still hold when the UPDATE runs.
-    first = session.scalars(take_first, params, execution_options={"synchronize_session": False}).first()
-    if first is not None:
-        return first
+    if (row := conn.execute(take_first, params).first()) is not None:
+        return from_row(row)
     tried: list[str] = []  # nothing taken: the queue is empty for me, or (PostgreSQL) a race; look one by one
     for _ in range(CANDIDATES):
         pair_id = session.exec(wanted, params={**params, "exclude": [*exclude, *tried]}).scalar_one_or_none()
@@ -124,8 +126,7 @@ def claim_next(
         took = session.exec(take, params={**params, "pair_id": pair_id},
                             execution_options={"synchronize_session": False})  # fmt: skip
         if took.rowcount == 1:
-            session.flush()
-            return session.get(Pair, pair_id, populate_existing=True)
+            return handout(session, pair_id)
         tried.append(pair_id)
     return None
 

@@ -6,6 +6,7 @@ from flask import Blueprint, abort, current_app, jsonify, render_template, reque
 
 from app.config import Settings, iso_z
 from app.store import assign, db, gold, history, progress, queries, queue_status
+from app.store.handout import Handout, handout
 from app.store.instructions import instruction_of
 from app.store.models import Pair, Run
 from app.web.auth import current_user
@@ -37,7 +38,7 @@ def _shown(pair_id: str, choice: str) -> str:
     return queries.SWAP_CHOICE[choice] if _swapped(pair_id) else choice
 
 
-def pair_public(pair: Pair, fps: int, reserved_until=None) -> dict:
+def pair_public(pair: Pair | Handout, fps: int, reserved_until=None) -> dict:
     """What an annotator may see of a pair: clips (in the order shown to them, under names of their own),
     timing and until when it is theirs; never rewards, metadata or whether the sides were swapped."""
     return {
@@ -49,7 +50,7 @@ def pair_public(pair: Pair, fps: int, reserved_until=None) -> dict:
     }
 
 
-def _held(session, pair: Pair | None, annotator_id: int) -> tuple[Pair | None, object]:
+def _held(session, pair: Handout | None, annotator_id: int) -> tuple[Handout | None, object]:
     """``(pair, until when it is mine)``, read in the write that handed it to me: its reservation, or for a
     gold pair my serve of it (one meaning for both: RELIABILITY 32)."""
     if pair is None or pair.gold_answer is None:
@@ -58,7 +59,7 @@ def _held(session, pair: Pair | None, annotator_id: int) -> tuple[Pair | None, o
     return pair, serve.until if serve is not None else None
 
 
-def _next_held(session, annotator_id: int, *args) -> tuple[Pair | None, object, dict]:
+def _next_held(session, annotator_id: int, *args) -> tuple[Handout | None, object, dict]:
     """The next pair, until when it is mine and its task, read in the transaction that handed it out (the
     run was loaded there already: no statement more)."""
     pair, run = assign.next_pair(session, annotator_id, *args)
@@ -66,9 +67,10 @@ def _next_held(session, annotator_id: int, *args) -> tuple[Pair | None, object, 
     return pair, until, _task(pair, run) if pair is not None else {}
 
 
-def _undo_held(session, pair_id: str, annotator_id: int, *args) -> tuple[Pair | None, object, dict]:
+def _undo_held(session, pair_id: str, annotator_id: int, *args) -> tuple[Handout | None, object, dict]:
     queries.undo_label(session, pair_id, annotator_id, *args)
-    pair, until = _held(session, session.get(Pair, pair_id, populate_existing=True), annotator_id)
+    session.flush()  # the undo's ORM changes, before the Core read of the pair below
+    pair, until = _held(session, handout(session, pair_id), annotator_id)
     return pair, until, _task(pair, session.get(Run, pair.run_id))
 
 
@@ -92,7 +94,7 @@ def next_pair():
     return jsonify({**pair_public(pair, s.clip_fps, until), **task})
 
 
-def _task(pair: Pair, run: Run | None) -> dict:
+def _task(pair: Handout, run: Run | None) -> dict:
     """The env, its instruction and whether answers wait for both clips: what the page needs besides clips."""
     return {"env": pair.env, "instruction": instruction_of(run, pair.env),
             "watch_first": run is None or run.watch_first is not False}  # fmt: skip
