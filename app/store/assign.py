@@ -13,7 +13,7 @@ import hmac
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import case, exists, func, or_, select
+from sqlalchemy import exists, func, or_, select
 from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
@@ -59,8 +59,10 @@ def _build_runs_query():
         exists().where(Pair.run_id == Run.id, Pair.labels_count < Pair.labels_wanted, Pair.render_status == "ready"),
         exists().where(_GOLD.run_id == Run.id, _GOLD.gold_answer.is_not(None), _GOLD.render_status == "ready"),
     )
-    gold_pairs = case((Run.gold_first > 0, select(func.count()).select_from(_GOLD)
-                       .where(_GOLD.run_id == Run.id, _GOLD.gold_answer.is_not(None)).scalar_subquery()))  # fmt: skip
+    # Every run's gold count (its index, ix_pairs_run_gold_id): the gold draw below needs it as much as
+    # qualification does, and knowing it is 0 saves a draw three statements.
+    gold_pairs = (select(func.count()).select_from(_GOLD)
+                  .where(_GOLD.run_id == Run.id, _GOLD.gold_answer.is_not(None)).scalar_subquery())  # fmt: skip
     let_in = exists().where(LetIn.run_id == Run.id, LetIn.annotator_id == me)
     excluded = select(Annotator.excluded).where(Annotator.id == me).scalar_subquery()
     answered = select(func.count()).select_from(Label).where(Label.annotator_id == me).scalar_subquery()
@@ -116,11 +118,13 @@ def _next(session: Session, annotator_id: int, now: datetime, lease_s: int, excl
     settled = now - timedelta(seconds=undo_s) if undo_s > 0 else None
     for work in works:
         run = work.run
-        q = gold.qualification(session, annotator_id, run, settled, work.gold_pairs, work.let_in)
+        have = work.gold_pairs or 0  # the run's gold pairs, as of this transaction
+        q = gold.qualification(session, annotator_id, run, settled, have, work.let_in)
         # off: too few gold pairs to qualify anyone; provisional: none left for me, as of now
         provisional = q.status in ("off", "provisional")
-        if provisional and gold.scan_due(run, now) and (had := work.gold_pairs or 0) < q.first:
-            if gold.ensure_gold(session, run, q.first, now, annotator_id) > had:  # new pairs made gold
+        if provisional and gold.scan_due(run, now) and have < q.first:
+            if (now_have := gold.ensure_gold(session, run, q.first, now, annotator_id)) > have:  # new gold pairs
+                have = now_have
                 q = gold.qualification(session, annotator_id, run, settled)
                 provisional = q.status in ("off", "provisional")
         if q.status == "qualifying":
@@ -132,10 +136,12 @@ def _next(session: Session, annotator_id: int, now: datetime, lease_s: int, excl
             continue
         if run.gold_rate > 0 and not provisional:  # provisional: nothing to draw until a new scan
             if _draw(seed, annotator_id, me.answered + len(exclude)) < run.gold_rate:
-                pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed)
-                if pair is None:  # I have seen every gold pair: promote one more clear pair, if any
-                    gold.ensure_gold(session, run, gold.gold_count(session, run.id) + 1, now, annotator_id)
-                    pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed)
+                pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed) if have else None
+                # I have seen every gold pair (or there is none): promote one more clear pair, if any; only
+                # when a scan is due, as ensure_gold would decide after two counts and a scan otherwise
+                if pair is None and gold.scan_due(run, now):
+                    if gold.ensure_gold(session, run, have + 1, now, annotator_id) > have:
+                        pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed)
                 if pair is not None:
                     return pair
         allowed.append(run.id)

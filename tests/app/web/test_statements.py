@@ -58,3 +58,39 @@ def test_refusals_still_say_why(app, client_as, add_pairs, send):
     assert send(c, f"/api/pairs/{a}/label", {"choice": "left"}).status_code == 201
     r = send(c, f"/api/pairs/{a}/label", {"choice": "left"})
     assert r.status_code == 409 and "already labeled" in r.get_json()["error"]
+
+
+def test_gold_draws_with_nothing_to_promote_cost_no_statement(app, client_as, add_pairs, send):
+    """Every answer draws gold (rate 1) on a run none of whose pairs can become gold: after the first scan the
+    draw costs nothing until the next scan is due (it used to cost two counts and two lookups each time)."""
+    from sqlmodel import Session
+
+    from app.store.models import Run
+
+    c = client_as()
+    ids = add_pairs(8)
+    with Session(engine_of(app)) as s:
+        run = s.get(Run, "run1")
+        run.gold_rate, run.gold_margin = 1.0, 1e9  # every answer draws; no pair is clear enough to be gold
+        s.add(run)
+        s.commit()
+    c.get("/api/pairs/next")  # the first draw scans (and finds nothing)
+    send(c, f"/api/pairs/{ids[0]}/label", {"choice": "left"})
+    seen = _counted(app)
+    for pid in ids[1:]:  # the test clock stands still: no scan is due again
+        k = len(seen)
+        assert c.get("/api/pairs/next").get_json()["pair_id"] == pid
+        assert len(seen) - k <= NEXT_STATEMENTS, seen[k:]
+        assert send(c, f"/api/pairs/{pid}/label", {"choice": "right"}).status_code == 201
+
+
+def test_the_hand_out_never_reads_the_payload(app, client_as, add_pairs, send):
+    """What next reads back is the page's fields, not the segments' payload (kilobytes a pair)."""
+    c = client_as()
+    ids = add_pairs(3)
+    seen = _counted(app)
+    for pid in ids:
+        assert c.get("/api/pairs/next").get_json()["pair_id"] == pid
+        assert send(c, f"/api/pairs/{pid}/label", {"choice": "left"}).status_code == 201
+    reads = [x for x in seen if "RETURNING" in x.upper() or x.lstrip().upper().startswith("SELECT")]
+    assert reads and not [x for x in reads if "payload" in x.lower()], reads
