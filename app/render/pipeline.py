@@ -12,7 +12,6 @@ import json
 import os
 import queue
 import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -23,42 +22,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-GL_BACKENDS = ("egl", "osmesa")
-GL_PACKAGES = "libegl1 libgl1-mesa-dri (EGL) or libosmesa6 libgl1-mesa-dri (OSMesa)"
+from app.render.gl import GL_BACKENDS, GL_PACKAGES, select_gl_backend  # noqa: F401 - callers import them from here
+
 CLIP_VERSION = 2  # bump when the look of a clip changes, so content-addressed names change too
-
-# A 1x1 render of an empty model: cheap, but loads the GL platform the way the worker will.
-_GL_PROBE = (
-    "import mujoco; r = mujoco.Renderer(mujoco.MjModel.from_xml_string('<mujoco/>'), 8, 8);"
-    " r.render(); r.close()"
-)
-
-
-def select_gl_backend(candidates: tuple[str, ...] = GL_BACKENDS) -> str:
-    """Settle ``MUJOCO_GL`` once for this process and its children: the first backend that renders."""
-    current = os.environ.get("MUJOCO_GL", "")
-    if current or "mujoco" in sys.modules:
-        # Chosen already (by the user, a parent process or an earlier import); mujoco cannot switch now.
-        return current
-    errors = []
-    for backend in candidates:
-        # A subprocess, because a failed GL platform cannot be unloaded from this interpreter.
-        probe = subprocess.run(
-            [sys.executable, "-c", _GL_PROBE],
-            env={**os.environ, "MUJOCO_GL": backend},
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        if probe.returncode == 0:
-            os.environ["MUJOCO_GL"] = backend
-            return backend
-        errors.append(
-            f"{backend}: {probe.stderr.strip().splitlines()[-1:] or ['exit ' + str(probe.returncode)]}"
-        )
-    raise RuntimeError(
-        f"no off-screen OpenGL for MuJoCo ({'; '.join(errors)}); install the Debian packages {GL_PACKAGES}"
-    )
 
 
 @dataclass(frozen=True)
@@ -257,10 +223,11 @@ def sweep_temps(media_dir: Path, older_than_s: float = 600.0) -> int:
     return n
 
 
-def clip_key(env_name: str, states: np.ndarray, cfg: RenderConfig) -> str:
-    """Content address of a clip: hash of the states and every setting that changes its pixels."""
+def clip_key(env_name: str, states: np.ndarray, cfg: RenderConfig, scene: Mapping | None = None) -> str:
+    """Content address of a clip: hash of the states, the scene they are drawn in and every setting that
+    changes its pixels (an empty or absent scene keeps the names clips had before scenes were stored)."""
     states = np.ascontiguousarray(states, dtype=np.float64)
-    settings = {
+    settings: dict = {
         "v": CLIP_VERSION,
         "env": env_name,
         "scene": asdict(cfg.scene(env_name)),
@@ -270,6 +237,8 @@ def clip_key(env_name: str, states: np.ndarray, cfg: RenderConfig) -> str:
         "counter": cfg.step_counter,
         "shape": list(states.shape),
     }
+    if scene:  # the same states draw another picture where Meta-World's object sits elsewhere
+        settings["model_scene"] = scene
     h = hashlib.sha256(json.dumps(settings, sort_keys=True).encode())
     h.update(states.tobytes())
     return f"{env_name}-{h.hexdigest()[:24]}"
@@ -290,14 +259,32 @@ class ClipRenderer:
     def __init__(self, config: RenderConfig | None = None):
         self.config = config or RenderConfig()
         self._envs: dict = {}
+        self._seed_scenes: dict[tuple[str, int], dict] = {}
 
     def env(self, env_name: str):
-        """The env that renders ``env_name``'s clips (made once, seed 0: only its model is used)."""
+        """The env that renders ``env_name``'s clips (made once; each segment loads its own scene into it)."""
         if env_name not in self._envs:
             from learner.envs import make_env  # after select_gl_backend(): importing it loads mujoco
 
-            self._envs[env_name] = make_env(env_name, seed=0)
+            env = self._envs[env_name] = make_env(env_name, seed=0)
+            self._seed_scenes[(env_name, 0)] = env.scene()  # before any segment's scene is loaded into it
         return self._envs[env_name]
+
+    def scene_of_seed(self, env_name: str, seed: int) -> dict:
+        """The scene an env made with ``seed`` draws (``Env.scene()``: Meta-World's object and goal; {} for
+        dm_control), computed once per (env, seed)."""
+        key = (env_name, int(seed))
+        if key not in self._seed_scenes:
+            from learner.envs import ENVS, make_env
+
+            if not (ENVS[env_name].scene_bodies or ENVS[env_name].scene_sites):
+                return {}  # dm_control: one model whatever the seed
+            env = make_env(env_name, seed=int(seed))
+            try:
+                self._seed_scenes[key] = env.scene()
+            finally:
+                env.close()
+        return self._seed_scenes[key]
 
     def render_options(self, env_name: str):
         """``learner.envs.RenderOptions`` for ``env_name``'s scene flags."""
@@ -309,60 +296,69 @@ class ClipRenderer:
             msaa=s.msaa, shadow_size=s.shadow_size,
         )
 
-    def iter_frames(self, env_name: str, states: np.ndarray):
-        """Yield stamped (H, W, 3) uint8 frames one by one, so encoding overlaps rendering."""
+    def iter_frames(self, env_name: str, states: np.ndarray, scene: Mapping | None = None):
+        """Yield stamped (H, W, 3) uint8 frames one by one, so encoding overlaps rendering. ``scene``: the
+        model positions the states were taken in (``Env.scene()``); None: those of seed 0."""
         env, opts, cfg = self.env(env_name), self.render_options(env_name), self.config
         states = np.atleast_2d(np.asarray(states, dtype=np.float64))
+        # Loaded for every segment: the env is shared, and the previous segment's scene must not linger.
+        env.load_scene(dict(scene) if scene is not None else self.scene_of_seed(env_name, 0))
         for i in range(len(states)):
             frame = env.render(states[i : i + 1], cfg.width, cfg.height, opts)[0]
             if cfg.step_counter:
                 stamp_step(frame, i + 1, len(states))
             yield frame
 
-    def frames(self, env_name: str, states: np.ndarray) -> np.ndarray:
+    def frames(self, env_name: str, states: np.ndarray, scene: Mapping | None = None) -> np.ndarray:
         """All frames of one segment: (T, H, W, 3) uint8, top row first."""
-        return np.stack(list(self.iter_frames(env_name, states)))
+        return np.stack(list(self.iter_frames(env_name, states, scene)))
 
     def render_clips(
-        self, env_name: str, segments: list[np.ndarray], media_dir: Path
+        self, env_name: str, segments: list[np.ndarray], media_dir: Path, scenes: list[Mapping | None] | None = None
     ) -> list[dict[str, str]]:
-        """Encode each segment's states as clips in ``media_dir``; returns {format: file name} per segment.
+        """Encode each segment's states (drawn in its scene, ``iter_frames``) as clips in ``media_dir``;
+        returns {format: file name} per segment.
 
         All ffmpeg processes start at once and are fed while the next segment renders; clips that exist
         already (same content address) are not rendered again.
         """
         media_dir = Path(media_dir)
         media_dir.mkdir(parents=True, exist_ok=True)
+        scenes = list(scenes) if scenes is not None else [None] * len(segments)
         jobs = []
-        for states in segments:
-            key = clip_key(env_name, states, self.config)
+        for states, scene in zip(segments, scenes, strict=True):
+            key = clip_key(env_name, states, self.config, scene)
             paths = {fmt: media_dir / f"{key}.{fmt}" for fmt in self.config.formats}
             jobs.append(
                 (
                     states,
+                    scene,
                     paths,
                     None if all(p.exists() for p in paths.values()) else _Encoder(paths, self.config),
                 )
             )
         try:
-            for states, _, enc in jobs:
+            for states, scene, _, enc in jobs:
                 if enc is not None:
-                    for frame in self.iter_frames(env_name, states):
+                    for frame in self.iter_frames(env_name, states, scene):
                         enc.write(frame)
                     enc.end()
-            return [enc.finish() if enc else {f: p.name for f, p in paths.items()} for _, paths, enc in jobs]
+            return [enc.finish() if enc else {f: p.name for f, p in paths.items()} for _, _, paths, enc in jobs]
         except BaseException:
-            for _, _, enc in jobs:
+            for _, _, _, enc in jobs:
                 if enc is not None:
                     enc.end()
                     enc.discard()
             raise
 
     def render_pair(
-        self, env_name: str, arrays: Mapping[str, np.ndarray], media_dir: Path
+        self, env_name: str, arrays: Mapping[str, np.ndarray], media_dir: Path, scene: Mapping | None = None
     ) -> dict[str, str | None]:
-        """Clips of a pair payload (app.store.payload keys); returns Pair's clip fields, e.g. ``left_clip``."""
-        left, right = self.render_clips(env_name, [arrays["left_states"], arrays["right_states"]], media_dir)
+        """Clips of a pair payload (app.store.payload keys), each side drawn in ``scene[side]`` (``Pair.scene``;
+        None: seed 0's); returns Pair's clip fields, e.g. ``left_clip``."""
+        scene = scene or {}
+        segments = [arrays["left_states"], arrays["right_states"]]
+        left, right = self.render_clips(env_name, segments, media_dir, [scene.get("left"), scene.get("right")])
         return {
             "left_clip": left.get("mp4"),
             "right_clip": right.get("mp4"),

@@ -28,6 +28,7 @@ from app.store.clips import store as store_clips
 from app.store.engine import database_clock, make_engine, transact
 from app.store.models import Pair, Run
 from app.store.payload import decode_payload
+from app.store.runs import run_config
 
 CANDIDATES = 8
 
@@ -190,9 +191,12 @@ def run_worker(
                 continue
             with Session(engine) as session:  # read the payload, then let go of the database
                 pair = session.get(Pair, pair_id)
-                env_name, blob = pair.env, pair.payload
+                env_name, blob, scene = pair.env, pair.payload, pair.scene
+                seed = run_seed(session.get(Run, pair.run_id)) if scene is None else None
             try:
-                clips = renderer.render_pair(env_name, decode_payload(blob), Path(media_dir))
+                if scene is None:  # a learner's pair: drawn in the scene of the seed its env was made with
+                    scene = dict.fromkeys(("left", "right"), renderer.scene_of_seed(env_name, seed))
+                clips = renderer.render_pair(env_name, decode_payload(blob), Path(media_dir), scene)
             except Exception:  # a bad payload or ffmpeg error fails this pair, not the worker
                 transact(engine, fail_pair, pair_id, cfg.worker_id, traceback.format_exc(), cfg.max_attempts)
                 continue
@@ -203,6 +207,14 @@ def run_worker(
         renderer.close()
         engine.dispose()
     return done
+
+
+def run_seed(run: Run | None) -> int:
+    """The seed a run's learner made its env with (``loop.seed``): Meta-World places its object by it."""
+    try:
+        return run_config(run).loop.seed if run is not None else 0
+    except (ValueError, TypeError, KeyError):  # a config no learner could start from: it asked no pairs
+        return 0
 
 
 def next_claim(session: Session, cfg: WorkerConfig, now: datetime) -> str | None:

@@ -30,41 +30,16 @@ from app.store.engine import database_clock, make_engine, transact
 from app.store.lease import HEARTBEAT_S, LeaseHeld, acquire, holder_id, note_resume, release, renew
 from app.store.migrations import migrate
 from app.store.models import Run
+from app.store.runs import run_config
 from app.store.sql_sink import SQLSink
 
 EXIT_BUSY = 3  # another learner holds the run's lease
 EXIT_FAILED = 1
-APP_KEYS = ("preset", "set", "labels_wanted")  # config_json keys that are not learner config fields
 
 
 def checkpoint_dir(instance: str | Path, run_id: str) -> Path:
     """Where a run's checkpoints live: ``<instance>/runs/<run_id>/checkpoints``."""
     return Path(instance) / "runs" / run_id / "checkpoints"
-
-
-def run_config(run: Run):
-    """The run's ``RunConfig``: ``config_json`` is ``{"preset": "cpu", "set": ["KEY=VALUE", ...], ...}``.
-
-    Other keys of the object are overrides too (``{"unsup_steps": 500}``); env, method and a non-zero
-    budget come from the run's columns; runs that ask people get ``ask_early``, ``fit_in_background`` and
-    ``first_ask_step`` (the end of the random steps) unless the config says.
-    """
-    from learner.config import apply_overrides, preset
-
-    raw = json.loads(run.config_json or "{}")
-    cfg = preset(raw.get("preset", "cpu"), run.env)
-    sets = [f"env={run.env}", f"method={run.method}"]
-    sets += [f"{k}={v}" for k, v in raw.items() if k not in APP_KEYS]
-    sets += list(raw.get("set", []))
-    # People should not wait for a session point, a fit, or pre-training: their first pairs come from the
-    # random steps (``first_ask_step``: seconds after Start instead of a minute or more).
-    people = {"ask_early": "true", "fit_in_background": "true", "first_ask_step": str(cfg.loop.seed_steps)}
-    for key, value in people.items():
-        if run.teacher != "oracle" and not any(x.startswith(f"{key}=") for x in sets):
-            sets.insert(2, f"{key}={value}")
-    if run.budget:
-        sets.append(f"budget={run.budget}")
-    return apply_overrides(cfg, sets)
 
 
 def make_teacher(engine: Engine, run: Run, cfg, undo_window_s: float, clock=utcnow) -> SQLTeacher:

@@ -124,6 +124,9 @@ class Pair(SQLModel, table=True):
     payload: bytes = Field(sa_column=Column(LargeBinary, nullable=False))  # app.payload.encode_payload
     tags: list[str] = Field(default_factory=list, sa_column=Column(JSON, nullable=False))
     meta: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
+    # {"left": Env.scene(), "right": ...}: the model positions each side's states were taken in (Meta-World
+    # places its object and goal per seed); None: the scene of the run's seed (app.render.worker).
+    scene: dict[str, Any] | None = Field(default=None, sa_column=Column(JSON, nullable=True))
     created_at: datetime = Field(default_factory=utcnow)
     # rendering (the render worker's fields)
     render_status: str = Field(default="pending", index=True)

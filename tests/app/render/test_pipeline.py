@@ -137,6 +137,35 @@ def test_metaworld_frames_upright_not_mirrored(renderer):
     assert np.median(red_cols) > np.median(yellow_cols) + w // 8
 
 
+def box_x(frame: np.ndarray) -> float:
+    """Mean column of the yellow button box in a button-press frame (where the object sits)."""
+    f = frame.astype(np.int16)
+    cols = np.argwhere((f[..., 0] > 150) & (f[..., 1] > 110) & (f[..., 2] < 60))[:, 1]
+    assert len(cols) > 100, "no button box in the frame"
+    return float(cols.mean())
+
+
+@pytest.mark.slow
+def test_metaworld_segment_is_drawn_in_its_own_scene(renderer):
+    from learner.envs import make_env
+
+    states = segment("button-press", 5, 2)  # seed 5 puts the button box 7.5 cm from seed 0's
+    env = make_env("button-press", 5)  # the simulator that took these states
+    try:
+        truth = env.render(states, 320, 240, renderer.render_options("button-press"))[:, COUNTER_ROWS:]
+        scene = env.scene()
+    finally:
+        env.close()
+    drawn = renderer.frames("button-press", states, scene)[:, COUNTER_ROWS:]
+    assert np.array_equal(drawn, truth)  # exactly the picture the states were taken in
+    seed0 = renderer.frames("button-press", states)[:, COUNTER_ROWS:]  # no scene: seed 0's model, as before
+    assert abs(box_x(seed0[-1]) - box_x(truth[-1])) > 5  # so seed 0's model draws the box elsewhere
+    again = renderer.frames("button-press", states, scene)[:, COUNTER_ROWS:]
+    assert np.array_equal(again, truth)  # a scene loaded for one segment does not linger into the next
+    assert clip_key("button-press", states, RenderConfig(), scene) != clip_key("button-press", states, RenderConfig())
+    assert clip_key("walker_walk", states, RenderConfig(), {}) == clip_key("walker_walk", states, RenderConfig())
+
+
 def _probe(code: str, **env) -> subprocess.CompletedProcess:
     clean = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     return subprocess.run(

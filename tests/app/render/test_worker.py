@@ -256,3 +256,60 @@ def test_sigkilled_workers_pair_is_rendered_by_the_next(db, tmp_path):
         assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == length
         assert (cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (320, 240)
         cap.release()
+
+
+def metaworld_pair(seed: int, length: int) -> tuple[bytes, np.ndarray, dict]:
+    """A button-press pair whose env was made with ``seed``: (payload, left states, that env's scene)."""
+    from learner.envs import make_env
+
+    env = make_env("button-press", seed)
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    arrays = {}
+    for side in ("left", "right"):
+        obs, acts, states = [], [], []
+        for _ in range(length):
+            acts.append(rng.uniform(-1, 1, env.act_dim).astype(np.float32))
+            obs.append(env.step(acts[-1]).obs)
+            states.append(env.physics_state())
+        arrays.update({f"{side}_obs": np.array(obs), f"{side}_actions": np.array(acts),
+                       f"{side}_true_rewards": np.zeros(length, np.float32), f"{side}_states": np.array(states)})  # fmt: skip
+    scene = env.scene()
+    env.close()
+    return encode_payload(arrays), arrays["left_states"], scene
+
+
+@pytest.mark.slow
+def test_metaworld_pairs_render_in_their_scene_or_their_runs_seed(db, tmp_path):
+    """A pair with a stored scene is drawn in it; one without, in the scene of its run's seed (not seed 0's)."""
+    import cv2
+
+    from app.render.pipeline import ClipRenderer
+    from tests.app.render.test_pipeline import COUNTER_ROWS, box_x
+
+    url, engine = db
+    stored, stored_states, stored_scene = metaworld_pair(6, 4)
+    legacy, legacy_states, seed_scene = metaworld_pair(5, 4)
+    with Session(engine) as s:
+        s.add(Run(id="mw", env="button-press", method="pebble", status="running", config_json='{"seed": 5}'))
+        s.commit()  # before its pairs: the unit of work does not order inserts by foreign key
+        for pid, blob, scene in (("stored", stored, {"left": stored_scene, "right": stored_scene}),
+                                 ("legacy", legacy, None)):  # fmt: skip
+            s.add(Pair(id=pid, run_id="mw", env="button-press", segment_length=4, payload=blob, scene=scene,
+                       created_at=NOW))  # fmt: skip
+        s.commit()
+    media = tmp_path / "media"
+    assert run_worker(url, media, WorkerConfig(poll_s=0.05, worker_id="w"), max_pairs=2) == 2
+    with ClipRenderer() as r:
+        for pid, states, scene in (("stored", stored_states, stored_scene), ("legacy", legacy_states, seed_scene)):
+            pair = get(engine, pid)
+            assert pair.render_status == "ready"
+            cap = cv2.VideoCapture(str(media / pair.left_clip))
+            ok, bgr = cap.read()
+            cap.release()
+            assert ok
+            clip = bgr[COUNTER_ROWS:, :, ::-1]
+            truth = r.frames("button-press", states[:1], scene)[0, COUNTER_ROWS:]
+            seed0 = r.frames("button-press", states[:1])[0, COUNTER_ROWS:]
+            assert abs(box_x(truth) - box_x(seed0)) > 5  # the two scenes put the box apart
+            assert abs(box_x(clip) - box_x(truth)) < 2, pid  # the clip shows it where the states' env had it
