@@ -7,6 +7,7 @@ import sys
 import click
 
 from app.cli.bench import bench_group
+from app.cli.campaign import campaign_group
 from app.cli.data import COMMANDS as DATA_COMMANDS
 from app.cli.pairs import pairs_group
 from app.runtime.serve import serve_command
@@ -21,6 +22,7 @@ def cli() -> None:
 cli.add_command(bench_group)
 cli.add_command(serve_command)
 cli.add_command(pairs_group)
+cli.add_command(campaign_group)
 for _command in DATA_COMMANDS:
     cli.add_command(_command)
 

@@ -61,6 +61,7 @@ class Run(SQLModel, table=True):
     gold_scan_at: datetime | None = None  # when its pairs were last looked through for automatic gold
     next_ask_step: int | None = None  # the learner's next query session (its heartbeat), for "next pairs in N s"
     steps_per_s: float | None = None  # the learner's recent pace, measured by its heartbeat
+    campaign: bool = False  # a labeling campaign: pairs from a file, no learner (app.store.campaigns)
     created_at: datetime = Field(default_factory=utcnow)
     updated_at: datetime = Field(default_factory=utcnow)
 

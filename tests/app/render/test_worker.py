@@ -273,7 +273,8 @@ def metaworld_pair(seed: int, length: int) -> tuple[bytes, np.ndarray, dict]:
             obs.append(env.step(acts[-1]).obs)
             states.append(env.physics_state())
         arrays.update({f"{side}_obs": np.array(obs), f"{side}_actions": np.array(acts),
-                       f"{side}_true_rewards": np.zeros(length, np.float32), f"{side}_states": np.array(states)})  # fmt: skip
+                       f"{side}_true_rewards": np.zeros(length, np.float32),
+                       f"{side}_states": np.array(states)})  # fmt: skip
     scene = env.scene()
     env.close()
     return encode_payload(arrays), arrays["left_states"], scene

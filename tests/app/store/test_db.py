@@ -161,11 +161,14 @@ def test_migrating_an_old_database_keeps_labels(tmp_path):
     changes = migrate(engine)
     assert "column labels.response_ms" in changes and "table metrics" in changes
     assert "column pairs.left_clip_webm" in changes and "column pairs.render_attempts" in changes
+    assert "column runs.campaign" in changes and "column pairs.scene" in changes  # issue 27, additive
     with engine.connect() as conn:
         assert current_version(conn) == latest_version()
         rows = conn.exec_driver_sql("SELECT pair_id, choice, response_ms FROM labels ORDER BY id").all()
         assert rows == [("p1", "left", None), ("p2", "equal", None)]
         assert conn.exec_driver_sql("SELECT render_attempts FROM pairs WHERE id='p1'").scalar() == 0
+        assert conn.exec_driver_sql("SELECT scene FROM pairs WHERE id='p1'").scalar() is None  # the run's seed's
+        assert set(conn.exec_driver_sql("SELECT campaign FROM runs").scalars()) == {0}  # old runs have learners
     cols = {c["name"] for c in inspect(engine).get_columns("pairs")}
     assert {"shown_at", "fps", "render_lease_until"} <= cols
     assert migrate(engine) == []  # a second run changes nothing
