@@ -2,7 +2,8 @@
 
 The supervisor is a thread of ``preflab serve``. Every ``poll_s`` it reads the runs table:
 
-- a run in ``running`` without a live learner gets one: ``python -m app.runtime.learner_proc RUN_ID``;
+- a run in ``running`` without a live learner gets one: ``python -m app.runtime.learner_proc RUN_ID``
+  (a campaign, ``Run.campaign``, never does: its pairs come from a file);
   its output goes to ``<instance>/runs/<run_id>/learner.log``;
 - a run that left ``running`` (a researcher pressed Stop) has its learner sent SIGTERM: it finishes
   the step, checkpoints and exits;
@@ -150,7 +151,9 @@ class Supervisor:
     def tick(self) -> None:
         """Reconcile children with the runs table once."""
         with Session(self.engine) as s:
-            running = set(s.exec(select(Run.id).where(Run.status == "running")).scalars())
+            # A campaign is labeled from a file: no learner to start (or stop) for it.
+            learning = select(Run.id).where(Run.status == "running", Run.campaign.is_not(True))
+            running = set(s.exec(learning).scalars())
         with self._lock:
             if self._stop.is_set():
                 return

@@ -11,7 +11,7 @@ import json
 import uuid
 from datetime import datetime
 
-from sqlalchemy import func, select, update
+from sqlalchemy import func, or_, select, update
 from sqlmodel import Session
 
 from app.config import iso_z
@@ -171,12 +171,14 @@ def set_labeling(s: Session, run_id: str, now: datetime, instruction: object = _
 
 def change_status(s: Session, run_id: str, action: str, now: datetime, max_running: int | None = None) -> Run:
     """``action`` is "start" or "stop"; 404 unknown run, 409 when the run's status does not allow it, or
-    when ``max_running`` runs are running already (each costs a learner process: RELIABILITY 38)."""
+    when ``max_running`` runs are running already (each costs a learner process: RELIABILITY 38; campaigns,
+    which have none, are not counted)."""
     ((target, allowed),) = TRANSITIONS[action].items()
     where = [Run.id == run_id, Run.status.in_(allowed)]
     if target == "running" and max_running is not None:  # counted in the same statement as the change
-        running = select(func.count()).select_from(Run).where(Run.status == "running").scalar_subquery()
-        where.append(running < max_running)
+        # A campaign has no learner process: it neither counts toward the cap nor waits for it.
+        learning = select(func.count()).select_from(Run).where(Run.status == "running", Run.campaign.is_not(True))
+        where.append(or_(Run.campaign.is_(True), learning.scalar_subquery() < max_running))
     changed = s.exec(update(Run).where(*where).values(status=target, updated_at=now)).rowcount
     run = s.get(Run, run_id, populate_existing=True)
     if run is None:

@@ -12,6 +12,7 @@ import time
 from datetime import timedelta
 
 import pytest
+from sqlalchemy import select
 from sqlmodel import Session
 
 from app.bench.serve import wait_for
@@ -193,6 +194,39 @@ def test_a_render_role_supervisor_starts_no_learner(app, engine):
         assert sup.learners == {} and len(sup.workers) == 1 and lease_of(engine, "r1") is None
     finally:
         sup.stop()
+
+
+@pytest.mark.slow
+def test_a_campaign_is_rendered_but_never_gets_a_learner(app, engine, tmp_path):
+    """Issue 27: a running campaign's pairs are rendered by the supervisor's render worker, and no learner
+    process runs for it, while the learner run beside it gets one."""
+    from app.config import utcnow
+    from app.store.campaigns import CampaignConfig, check_file, import_campaign
+    from app.store.models import Pair
+    from learner.pair_files import write_pair_file
+    from learner.pair_make import MakeConfig, make_pairs
+
+    path = tmp_path / "c.jsonl"
+    write_pair_file(path, make_pairs(MakeConfig(env="cartpole_swingup", pairs=2, segment_length=6)))
+    cfg = CampaignConfig(env="cartpole_swingup", run_id="camp", k=1, gold_first=0)
+    import_campaign(engine, check_file(path, "cartpole_swingup"), cfg, utcnow())
+    add_run(engine)  # r1: a learner run, running
+    sup = Supervisor(str(engine.url), app.instance_path, app.config["PREFLAB"].media_dir, render_workers=1,
+                     poll_s=0.3, log=lambda m: None)  # fmt: skip
+
+    def rendered() -> bool:
+        with Session(engine) as s:
+            return set(s.exec(select(Pair.render_status).where(Pair.run_id == "camp")).scalars()) == {"ready"}
+
+    sup.start()
+    try:
+        wait_for(rendered, 120)
+        wait_for(lambda: "r1" in sup.pids(), 60)
+        assert set(sup.pids()) == {"r1", "render-0"}  # a learner for the run, none for the campaign
+        assert "camp" not in sup.learners and lease_of(engine, "camp") is None
+    finally:
+        sup.stop()
+    assert not sup.learner_log("camp").exists()  # no learner process was ever started for it
 
 
 def test_serve_role_web_runs_the_web_server_only(tmp_path):

@@ -329,6 +329,20 @@ def test_38_running_runs_are_capped(app, client_as, send):
         assert len(s.exec(select(Run.id).where(Run.status == "running")).all()) == 2
 
 
+def test_38_campaigns_run_no_learner_so_they_are_not_capped(app, client_as, send):
+    app.config["PREFLAB"] = replace(app.config["PREFLAB"], max_running_runs=1)
+    researcher = client_as("researcher")
+    live = send(researcher, "/api/runs", {"env": "cartpole_swingup", "method": "pebble"}).json["run_id"]
+    with Session(engine_of(app)) as s:
+        s.add_all([Run(id=c, env="walker_walk", method="campaign", campaign=True) for c in ("camp1", "camp2")])
+        s.commit()
+    assert send(researcher, "/api/runs/camp1/start").status_code == 200
+    assert send(researcher, f"/api/runs/{live}/start").status_code == 200  # the campaign took no learner's place
+    assert send(researcher, "/api/runs/camp2/start").status_code == 200  # nor does it wait for one
+    other = send(researcher, "/api/runs", {"env": "cartpole_swingup", "method": "pebble"}).json["run_id"]
+    assert send(researcher, f"/api/runs/{other}/start").status_code == 409  # learner runs are still capped
+
+
 def test_39_database_files_and_folders_are_private(tmp_path):
     app = create_app(Settings(instance_path=tmp_path / "inst", secret_key="k"))
     db.transact(engine_of(app), create_user, "ann", "annotator")  # a write: WAL and SHM exist now
