@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import sys
+from datetime import datetime, timezone
 from pathlib import Path
 
 import click
@@ -15,6 +16,7 @@ from sqlalchemy import Engine
 from app.store import db
 from app.store.datasets import ImportFailed, import_jsonl, write_export
 from app.store.migrations import migrate
+from app.store.offline_export import FORMATS, ExportFilter, write_pt
 from app.store.users import create_user
 
 DB_HELP = "SQLAlchemy URL (default: $DATABASE_URL, else sqlite:///instance/preflab.sqlite)."
@@ -46,14 +48,32 @@ def _fail(message: str) -> None:
 @click.command("export")
 @click.option("--db", "db_url", help=DB_HELP)
 @click.option(
-    "--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="JSONL file to write."
+    "--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="File to write (.jsonl / .npz)."
 )
 @click.option("--run", "run_id", help="Only pairs of this run.")
 @click.option("--source", type=click.Choice(["human", "oracle"]), help="Only labels from this source.")
-def export_cmd(db_url: str | None, out: Path, run_id: str | None, source: str | None) -> None:
-    """Write labeled pairs as JSONL (written to a temp file, then renamed)."""
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="jsonl", show_default=True,
+              help="jsonl: one line per label. preference-transformer: one .npz of Preference Transformer's "
+                   "pref_dataset (observations, actions, observations_2, actions_2, timestep_1, timestep_2, "
+                   "labels), one row per pair, its label the majority of its answers.")
+@click.option("--since", type=click.DateTime(["%Y-%m-%dT%H:%M:%S", "%Y-%m-%d"]),
+              help="preference-transformer: only labels given at or after this UTC time.")
+@click.option("--excluded/--no-excluded", default=False, help="preference-transformer: count excluded annotators.")
+@click.option("--gold/--no-gold", default=False, help="preference-transformer: also export gold pairs.")
+def export_cmd(db_url: str | None, out: Path, run_id: str | None, source: str | None, fmt: str,
+               since: datetime | None, excluded: bool, gold: bool) -> None:  # fmt: skip
+    """Write labeled pairs (written to a temp file, then renamed)."""
+    if fmt == "jsonl" and (since is not None or excluded or gold):
+        _fail("--since, --excluded and --gold filter --format preference-transformer; the JSONL has every label")
     try:
-        n = write_export(open_db(db_url), out, run_id, source)
+        if fmt == "jsonl":
+            n = write_export(open_db(db_url), out, run_id, source)
+        else:
+            since = since.replace(tzinfo=timezone.utc) if since is not None else None
+            f = ExportFilter(run_id=run_id, source=source or "human", since=since, excluded=excluded, gold=gold)
+            n = write_pt(open_db(db_url), out, f)
+            click.echo(f"wrote {n} pairs ({fmt}) to {out}")
+            return
     except Exception as exc:  # noqa: BLE001 - one-line message contract
         _fail(f"{type(exc).__name__}: {exc}")
     click.echo(f"wrote {n} labels to {out}")
