@@ -61,6 +61,7 @@ class Run(SQLModel, table=True):
     gold_scan_at: datetime | None = None  # when its pairs were last looked through for automatic gold
     next_ask_step: int | None = None  # the learner's next query session (its heartbeat), for "next pairs in N s"
     steps_per_s: float | None = None  # the learner's recent pace, measured by its heartbeat
+    campaign: bool = False  # a labeling campaign: pairs from a file, no learner (app.store.campaigns)
     created_at: datetime = Field(default_factory=utcnow)
     updated_at: datetime = Field(default_factory=utcnow)
 
@@ -124,6 +125,9 @@ class Pair(SQLModel, table=True):
     payload: bytes = Field(sa_column=Column(LargeBinary, nullable=False))  # app.payload.encode_payload
     tags: list[str] = Field(default_factory=list, sa_column=Column(JSON, nullable=False))
     meta: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
+    # {"left": Env.scene(), "right": ...}: the model positions each side's states were taken in (Meta-World
+    # places its object and goal per seed); None: the scene of the run's seed (app.render.worker).
+    scene: dict[str, Any] | None = Field(default=None, sa_column=Column(JSON, nullable=True))
     created_at: datetime = Field(default_factory=utcnow)
     # rendering (the render worker's fields)
     render_status: str = Field(default="pending", index=True)

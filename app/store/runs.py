@@ -11,7 +11,7 @@ import json
 import uuid
 from datetime import datetime
 
-from sqlalchemy import func, select, update
+from sqlalchemy import func, or_, select, update
 from sqlmodel import Session
 
 from app.config import iso_z
@@ -46,6 +46,34 @@ def run_public(run: Run) -> dict:
         **{key: getattr(run, key) for key in GOLD_SETTINGS},
         "updated_at": iso_z(run.updated_at),
     }
+
+
+APP_KEYS = ("preset", "set", "labels_wanted")  # config_json keys that are not learner config fields
+
+
+def run_config(run: Run):
+    """The run's ``RunConfig``: ``config_json`` is ``{"preset": "cpu", "set": ["KEY=VALUE", ...], ...}``.
+
+    Other keys of the object are overrides too (``{"unsup_steps": 500}``); env, method and a non-zero
+    budget come from the run's columns; runs that ask people get ``ask_early``, ``fit_in_background`` and
+    ``first_ask_step`` (the end of the random steps) unless the config says.
+    """
+    from learner.config import apply_overrides, preset
+
+    raw = json.loads(run.config_json or "{}")
+    cfg = preset(raw.get("preset", "cpu"), run.env)
+    sets = [f"env={run.env}", f"method={run.method}"]
+    sets += [f"{k}={v}" for k, v in raw.items() if k not in APP_KEYS]
+    sets += list(raw.get("set", []))
+    # People should not wait for a session point, a fit, or pre-training: their first pairs come from the
+    # random steps (``first_ask_step``: seconds after Start instead of a minute or more).
+    people = {"ask_early": "true", "fit_in_background": "true", "first_ask_step": str(cfg.loop.seed_steps)}
+    for key, value in people.items():
+        if run.teacher != "oracle" and not any(x.startswith(f"{key}=") for x in sets):
+            sets.insert(2, f"{key}={value}")
+    if run.budget:
+        sets.append(f"budget={run.budget}")
+    return apply_overrides(cfg, sets)
 
 
 def list_runs(s: Session) -> list[Run]:
@@ -143,12 +171,14 @@ def set_labeling(s: Session, run_id: str, now: datetime, instruction: object = _
 
 def change_status(s: Session, run_id: str, action: str, now: datetime, max_running: int | None = None) -> Run:
     """``action`` is "start" or "stop"; 404 unknown run, 409 when the run's status does not allow it, or
-    when ``max_running`` runs are running already (each costs a learner process: RELIABILITY 38)."""
+    when ``max_running`` runs are running already (each costs a learner process: RELIABILITY 38; campaigns,
+    which have none, are not counted)."""
     ((target, allowed),) = TRANSITIONS[action].items()
     where = [Run.id == run_id, Run.status.in_(allowed)]
     if target == "running" and max_running is not None:  # counted in the same statement as the change
-        running = select(func.count()).select_from(Run).where(Run.status == "running").scalar_subquery()
-        where.append(running < max_running)
+        # A campaign has no learner process: it neither counts toward the cap nor waits for it.
+        learning = select(func.count()).select_from(Run).where(Run.status == "running", Run.campaign.is_not(True))
+        where.append(or_(Run.campaign.is_(True), learning.scalar_subquery() < max_running))
     changed = s.exec(update(Run).where(*where).values(status=target, updated_at=now)).rowcount
     run = s.get(Run, run_id, populate_existing=True)
     if run is None:
