@@ -161,8 +161,9 @@ def submit_label(
     now: datetime,
     client_ms: int | None = None,
     swapped: bool = False,
-) -> Label:
-    """Store ``annotator_id``'s answer; raise ``QueueError`` (404/409/400) and write nothing if refused.
+) -> int:
+    """Store ``annotator_id``'s answer and return its label id; raise ``QueueError`` (404/409/400) and write
+    nothing if refused.
 
     ``choice`` is what the person pressed on the page; with ``swapped`` it is mapped back to the
     learner's order here, once (RELIABILITY 29), and the label records ``swapped``."""
@@ -214,29 +215,22 @@ _INSERT_LABEL = insert(Label.__table__).returning(Label.__table__.c.id)
 
 
 def _insert_label(session: Session, pair_id: str, annotator_id: int, choice: str, now: datetime,
-                  response_ms: int | None, swapped: bool) -> Label:  # fmt: skip
-    label = Label(
-        pair_id=pair_id,
-        annotator_id=annotator_id,
-        source="human",
-        choice=SWAP_CHOICE[choice] if swapped else choice,
-        created_at=now,
-        response_ms=response_ms,
-        swapped=swapped,
-    )
-    # One Core INSERT on the request's connection, not the ORM's unit of work: nothing else in the request
-    # reads the label back through the session, and the flush machinery was a tenth of the answer's CPU.
+                  response_ms: int | None, swapped: bool) -> int:  # fmt: skip
+    """The new label's id. One Core INSERT on the request's connection, every column given, no ``Label``
+    object: nothing in the request reads it back, and building and dumping one was 8 % of an answer's CPU."""
+    values = {"pair_id": pair_id, "annotator_id": annotator_id, "source": "human", "oracle_spec": None,
+              "choice": SWAP_CHOICE[choice] if swapped else choice, "created_at": now, "response_ms": response_ms,
+              "swapped": swapped, "excluded": False}  # fmt: skip
     try:
-        label.id = session.connection().execute(_INSERT_LABEL, label.model_dump(exclude={"id"})).scalar_one()
+        return session.connection().execute(_INSERT_LABEL, values).scalar_one()
     except IntegrityError as exc:  # a concurrent double submit lost the race on the UNIQUE key
         raise QueueError(409, "you already labeled this pair") from exc
-    return label
 
 
 def _submit_gold(
     session: Session, pair: Pair, annotator_id: int, choice: str, now: datetime, client_ms: int | None,
     swapped: bool,
-) -> Label:
+) -> int:
     """An answer on a gold pair: allowed to whoever it was handed to (its ``GoldServe``); counts nowhere
     but in that person's gold accuracy."""
     serve = serve_of(session, pair.id, annotator_id)
@@ -255,7 +249,7 @@ def _submit_gold(
         session.flush()
     except IntegrityError as exc:
         raise QueueError(409, "you already labeled this pair") from exc
-    return label
+    return label.id
 
 
 def _response_ms(pair: Pair, annotator_id: int, now: datetime, client_ms: int | None) -> int | None:

@@ -128,11 +128,11 @@ def label(pair_id: str):
     if client_ms is not None:
         client_ms = int_in(client_ms, "response_ms", 0, MAX_RESPONSE_MS)
     try:
-        saved = db.write(queries.submit_label, pair_id, _me(), choice, s.clock(), client_ms, _swapped(pair_id))
+        label_id = db.write(queries.submit_label, pair_id, _me(), choice, s.clock(), client_ms, _swapped(pair_id))
     except queries.QueueError as exc:
         abort(exc.status, exc.message)
     # The answer echoes what the person pressed; the stored choice is in the learner's order.
-    return jsonify({"pair_id": pair_id, "choice": choice, "label_id": saved.id}), 201
+    return jsonify({"pair_id": pair_id, "choice": choice, "label_id": label_id}), 201
 
 
 @bp.post("/api/pairs/<pair_id>/undo")

@@ -94,3 +94,17 @@ def test_the_hand_out_never_reads_the_payload(app, client_as, add_pairs, send):
         assert send(c, f"/api/pairs/{pid}/label", {"choice": "left"}).status_code == 201
     reads = [x for x in seen if "RETURNING" in x.upper() or x.lstrip().upper().startswith("SELECT")]
     assert reads and not [x for x in reads if "payload" in x.lower()], reads
+
+
+def test_the_answer_insert_gives_every_column_of_a_label(app, client_as, add_pairs, send):
+    """The answer's Core INSERT lists its columns by hand: a column added to Label must be added there too."""
+    from app.store.models import Label
+
+    c = client_as()
+    (pid,) = add_pairs(1)
+    seen = _counted(app)
+    assert c.get("/api/pairs/next").get_json()["pair_id"] == pid
+    assert send(c, f"/api/pairs/{pid}/label", {"choice": "left"}).status_code == 201
+    (insert,) = [x for x in seen if x.lstrip().upper().startswith("INSERT INTO LABELS")]
+    named = insert[insert.index("(") + 1 : insert.index(")")].replace(" ", "").split(",")
+    assert sorted(named) == sorted(c.name for c in Label.__table__.c if c.name != "id")
