@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from datetime import datetime, timedelta
 
 from sqlalchemy import exists, func, or_, select
@@ -29,11 +29,30 @@ def _draw(seed: str, annotator_id: int, n: int) -> float:
 
 
 @dataclass(frozen=True)
+class RunView:
+    """What the hand-out reads of a run: a snapshot by Core (an ORM ``Run`` per request was the last ORM
+    load on the path), never written back (``gold.ensure_gold`` stamps its scan by an UPDATE)."""
+
+    id: str
+    env: str
+    gold_first: int
+    gold_pass: int
+    gold_rate: float
+    gold_margin: float
+    gold_scan_at: datetime | None
+    instruction: str | None
+    watch_first: bool | None
+
+
+_RUN_COLUMNS = tuple(Run.__table__.c[f.name] for f in fields(RunView))
+
+
+@dataclass(frozen=True)
 class _RunWork:
     """A running run with work, and what the hand-out needs to know about me there."""
 
-    run: Run
-    gold_pairs: int | None  # None: not counted (the run has no qualification)
+    run: RunView
+    gold_pairs: int  # the run's gold pairs
     let_in: bool
 
 
@@ -69,7 +88,7 @@ def _build_runs_query():
     held = (select(Pair.run_id).where(Pair.reserved_by == me, Pair.reserved_until >= now, Pair.id.not_in(exclude))
             .order_by(Pair.shown_at, Pair.id).limit(1))  # fmt: skip
     return (
-        select(Run, gold_pairs, let_in, excluded, gold.live_serve_id(me, now, exclude), answered,
+        select(*_RUN_COLUMNS, gold_pairs, let_in, excluded, gold.live_serve_id(me, now, exclude), answered,
                held.with_only_columns(Pair.id).scalar_subquery(), held.scalar_subquery())
         .where(Run.status == "running", has_work)
         .order_by(Run.created_at, Run.id)
@@ -83,11 +102,13 @@ def _runs_with_work(session: Session, annotator_id: int, now: datetime, exclude:
     """``(runs, me)``: the running runs that have ready pairs someone could be given, or gold pairs, oldest
     first (a stopped run serves nothing: its learner is not there to use the answers), each with its gold
     count and whether I was let in; and what the hand-out needs to know about me (``_Me``). One statement."""
-    rows = session.exec(_RUNS_QUERY, params={"me": annotator_id, "now": now, "exclude": list(exclude)}).all()
+    params = {"me": annotator_id, "now": now, "exclude": list(exclude)}
+    rows = session.connection().execute(_RUNS_QUERY, params).all()
     if not rows:
         return [], _Me(None, None, 0, None, None)
-    works = [_RunWork(run, gold_pairs, bool(let)) for run, gold_pairs, let, *_ in rows]
-    return works, _Me(*rows[0][3:])
+    n = len(_RUN_COLUMNS)
+    works = [_RunWork(RunView(*row[:n]), row[n], bool(row[n + 1])) for row in rows]
+    return works, _Me(*rows[0][n + 2 :])
 
 
 def next_pair(
@@ -98,7 +119,7 @@ def next_pair(
     exclude: tuple[str, ...] = (),
     seed: str = "",
     undo_s: float = 0,
-) -> tuple[Handout | None, Run | None]:
+) -> tuple[Handout | None, RunView | None]:
     """Reserve (or hand out, for gold) the next pair for ``annotator_id`` and return it with its run;
     ``(None, None)`` when there is none for me. Gold answers younger than ``undo_s`` do not count toward
     qualification yet (``gold.qualification``)."""
@@ -118,11 +139,13 @@ def _next(session: Session, annotator_id: int, now: datetime, lease_s: int, excl
     settled = now - timedelta(seconds=undo_s) if undo_s > 0 else None
     for work in works:
         run = work.run
-        have = work.gold_pairs or 0  # the run's gold pairs, as of this transaction
+        have = work.gold_pairs  # the run's gold pairs, as of this transaction
+        scanned = False  # the snapshot's gold_scan_at does not move when this request scans
         q = gold.qualification(session, annotator_id, run, settled, have, work.let_in)
         # off: too few gold pairs to qualify anyone; provisional: none left for me, as of now
         provisional = q.status in ("off", "provisional")
         if provisional and gold.scan_due(run, now) and have < q.first:
+            scanned = True
             if (now_have := gold.ensure_gold(session, run, q.first, now, annotator_id)) > have:  # new gold pairs
                 have = now_have
                 q = gold.qualification(session, annotator_id, run, settled)
@@ -139,7 +162,7 @@ def _next(session: Session, annotator_id: int, now: datetime, lease_s: int, excl
                 pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed) if have else None
                 # I have seen every gold pair (or there is none): promote one more clear pair, if any; only
                 # when a scan is due, as ensure_gold would decide after two counts and a scan otherwise
-                if pair is None and gold.scan_due(run, now):
+                if pair is None and not scanned and gold.scan_due(run, now):
                     if gold.ensure_gold(session, run, have + 1, now, annotator_id) > have:
                         pair = gold.serve_gold(session, annotator_id, run.id, now, lease_s, exclude, seed)
                 if pair is not None:

@@ -24,7 +24,7 @@ import hmac
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 
-from sqlalchemy import and_, exists, func, or_, select
+from sqlalchemy import and_, exists, func, or_, select, update
 from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
@@ -141,8 +141,8 @@ def ensure_gold(session: Session, run: Run, want: int, now: datetime, unseen_by:
         return have
     if not scan_due(run, now):
         return have  # looked a moment ago: the claims of a busy queue must not rescan it each time
-    run.gold_scan_at = now
-    session.add(run)
+    # An UPDATE, not an ORM change: the hand-out passes a snapshot of the run (``assign.RunView``).
+    session.exec(update(Run).where(Run.id == run.id).values(gold_scan_at=now))
     copied = select(Pair.gold_of).where(Pair.gold_of.is_not(None))
     where = [Pair.run_id == run.id, Pair.render_status == "ready", Pair.gold_answer.is_(None),
              Pair.labels_wanted > 0, Pair.id.not_in(copied)]  # fmt: skip

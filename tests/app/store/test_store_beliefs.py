@@ -137,9 +137,9 @@ def test_a_database_from_before_beliefs_is_migrated_with_its_labels(tmp_path):
     con.executescript("""
         INSERT INTO runs (id, env, method, teacher, status, budget, labels_used, labels_withdrawn, env_steps,
           audit_fraction, config_json, waiting_labels, watch_first, gold_first, gold_pass, gold_rate, gold_margin,
-          created_at, updated_at)
+          campaign, created_at, updated_at)
           VALUES ('old', 'walker_walk', 'pebble', 'human', 'stopped', 10, 0, 0, 0, 0.1, '{}', 0, 1, 0, 0, 0, 0.5,
-          '2026-01-01 00:00:00', '2026-01-01 00:00:00');
+          0, '2026-01-01 00:00:00', '2026-01-01 00:00:00');
         INSERT INTO pairs (id, run_id, env, segment_length, payload, tags, meta, created_at, render_status,
           render_attempts, labels_wanted, labels_count)
           VALUES ('p1', 'old', 'walker_walk', 8, x'00', '[]', '{}', '2026-01-01 00:00:00', 'ready', 0, 1, 1);
