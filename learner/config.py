@@ -251,6 +251,11 @@ class LoopConfig:
     run computes, not what: journals and checkpoints ignore it, as they do ``threads``."""
     replay_capacity: int = 0
     """Replay slots; 0 = ``steps`` (PEBBLE keeps every transition)."""
+    fresh_teacher: bool = True
+    """ns / strapper: each session after the first fits its teacher from fresh weights, not from the last
+    student (Algorithm 1). A continued teacher could not refit the labels (train 0.68-0.93 on cartpole,
+    issue 24): the peer term's saturated rewards carry over. Each session is then the fit the reward
+    benchmark validated. pebble and the other methods continue their model, as B-Pref does."""
 
 
 @dataclass(frozen=True)

@@ -100,8 +100,7 @@ class Learner:
         self.labeled_ids: list[str] = []  # the query id of each labeled row (withdrawals name them)
         self.labels_withdrawn = 0  # answers taken back after delivery (their annotator was excluded)
         self.pending: dict[str, PairBatch] = {}  # query id -> the one pair asked, until answered
-        # Counters (all part of a checkpoint).
-        self.step_count = 0
+        self.step_count = 0  # this and the counters below: all part of a checkpoint
         self.episode = 0
         self.episode_return = 0.0
         self.episode_success = False
@@ -218,7 +217,8 @@ class Learner:
             unlabeled = self.buffer.sample_pairs(n_u, self.seg_len, self.rng, lc.query_recent_episodes)
         n_labels = int((~np.isnan(self.labels)).sum())
         return (self.labeled, self.labels.copy(), unlabeled, self.cfg.semi), \
-            {"margin": lc.crop_margin, "updates": schedule_updates(n_labels, self.cfg.reward)}
+            {"margin": lc.crop_margin, "updates": schedule_updates(n_labels, self.cfg.reward),
+             "fresh_teacher": lc.fresh_teacher and self.fits > 0}
 
     def train_reward(self) -> dict:
         """Fit the reward ensemble on the labels so far with the configured method, then relabel."""

@@ -51,6 +51,9 @@ def pseudo_label(
 def self_train(model: RewardEnsemble, data: FitData, cfg: SemiConfig, rng: np.random.Generator,
                teacher_aug: bool, student_amp: bool, alpha: float) -> dict:  # fmt: skip
     """Fit a teacher on D_L, then rounds of: pseudo-label D_U, train a student on D_L ∪ D_U^k, hand over."""
+    if data.fresh_teacher:  # fresh weights and optimizer, drawn from the fit's own generator
+        fresh = RewardEnsemble(model.obs_dim, model.act_dim, model.cfg, int(rng.integers(2**31)), str(model.device))
+        model.load_state_dict(fresh.state_dict())
     teacher_fit = fit(model, data, rng)
     account = unlabeled_set(model, data, cfg, rng)
     teacher, rounds, conf = model, [], np.zeros(0)
@@ -98,7 +101,9 @@ def self_train(model: RewardEnsemble, data: FitData, cfg: SemiConfig, rng: np.ra
         teacher = student  # the student of round k is the teacher of round k+1
     if teacher is not model:
         model.load_state_dict(teacher.state_dict())
-    return {**metrics, **account.report(conf), "teacher_fit": teacher_fit, "iterations": rounds}
+    # The teacher's own fit to the labels, flat: how far the student's fit moved the model off them.
+    return {**metrics, **account.report(conf), "teacher_train_accuracy": teacher_fit["train_accuracy"],
+            "teacher_fit": teacher_fit, "iterations": rounds}  # fmt: skip
 
 
 def ns(model, data, cfg, rng) -> dict:

@@ -155,6 +155,7 @@ def train_reward(
     margin: int = 0,
     updates: int | None = None,
     on_update: Callable[[int], None] | None = None,
+    fresh_teacher: bool = False,
 ) -> dict:
     """Train ``model`` in place with ``method`` on labels ``y`` plus ``unlabeled`` pairs.
 
@@ -163,7 +164,8 @@ def train_reward(
     unlabeled pairs kept at τ: for pl/surf/fixmatch at least once during the fit, for ns/strapper(-paper)
     in the last round), ``pseudo_label_accuracy`` (against the oracle), ``pseudo_label_candidates``,
     ``confidence_hist`` / ``confidence_bins`` and, for ns and strapper(-paper), ``teacher_fit`` and per-round
-    ``iterations``. ``on_update`` is called after every minibatch update (learning curves).
+    ``iterations``. ``on_update`` is called after every minibatch update (learning curves); ``fresh_teacher``:
+    ns and strapper(-paper) fit their teacher from fresh weights (``LoopConfig.fresh_teacher``).
     """
     if method not in METHODS:
         raise ValueError(f"unknown reward-learning method {method!r}; valid: {', '.join(sorted(METHODS))}")
@@ -172,5 +174,5 @@ def train_reward(
     else:
         source = labeled.take(np.arange(0)) if unlabeled is None or len(unlabeled) == 0 else unlabeled
         useg, truth = pair_tensor(source, model.device), pair_truth(source, margin)
-    data = FitData(labeled, y, useg, truth, margin, updates, on_update)
+    data = FitData(labeled, y, useg, truth, margin, updates, on_update, fresh_teacher)
     return {"method": method, **METHODS[method](model, data, cfg, rng)}

@@ -39,6 +39,7 @@ class FitData(NamedTuple):
     margin: int  # steps on each side outside the labeled window
     updates: int | None  # minibatch updates per fit; None: PEBBLE's early-stopping epochs
     on_update: Callable[[int], None] | None = None  # called after every update of every fit
+    fresh_teacher: bool = False  # self-training: the teacher starts from fresh weights (the loop's later sessions)
 
     @property
     def seg_len(self) -> int:

@@ -27,12 +27,26 @@ from learner.config import RunConfig, apply_overrides, preset
 from learner.envs import ENVS
 
 
-def make_config(env: str, method: str, seed: int, steps: int, budget: int | None, preset_name: str,
-                overrides: list[str], threads: int) -> RunConfig:
+def make_config(
+    env: str,
+    method: str,
+    seed: int,
+    steps: int,
+    budget: int | None,
+    preset_name: str,
+    overrides: list[str],
+    threads: int,
+) -> RunConfig:
     """The run's config: preset for the env, then the command's fields, then ``--set`` overrides."""
     cfg = preset(preset_name, env)
-    loop = replace(cfg.loop, method=method, seed=seed, steps=steps, threads=threads,
-                   budget=cfg.loop.budget if budget is None else budget)
+    loop = replace(
+        cfg.loop,
+        method=method,
+        seed=seed,
+        steps=steps,
+        threads=threads,
+        budget=cfg.loop.budget if budget is None else budget,
+    )
     return apply_overrides(replace(cfg, loop=loop), overrides)
 
 
@@ -73,11 +87,16 @@ def _worker(cfg: RunConfig) -> dict:
         records = [json.loads(line) for line in part.read_text().splitlines()]
     acc = learner.last_accuracy
     return {
-        "method": cfg.loop.method, "seed": cfg.loop.seed, "steps": learner.step_count,
+        "method": cfg.loop.method,
+        "seed": cfg.loop.seed,
+        "steps": learner.step_count,
         # Throughput leaves the evaluation episodes out: they cost every method alike and are not training.
-        "wall_s": wall, "eval_s": eval_s, "steps_per_s": learner.step_count / (wall - eval_s),
+        "wall_s": wall,
+        "eval_s": eval_s,
+        "steps_per_s": learner.step_count / (wall - eval_s),
         "labels_used": learner.labels_used,
-        "reward_accuracy": None if acc != acc else acc, "timings_s": learner.timings,  # NaN is not JSON
+        "reward_accuracy": None if acc != acc else acc,
+        "timings_s": learner.timings,  # NaN is not JSON
         "records": records,
     }
 
@@ -124,19 +143,35 @@ def _summarise(records: list[dict], runs: list[dict]) -> dict:
                     and r["seed"] == run["seed"]]  # fmt: skip
         evals = [r for r in records if r.get("event") == "eval" and r["method"] == run["method"]
                  and r["seed"] == run["seed"]]  # fmt: skip
-        per_run.append({
-            **run,
-            # final_return / final_success: the final deterministic evaluation's (B-Pref); train_*: the
-            # mean of the last 5 training episodes (sampled actions), what final_* meant before.
-            **run_eval(evals),
-            "train_final_return": float(np.mean([r["episode_return"] for r in last])) if last else None,
-            "train_final_success": float(np.mean([r["success"] for r in last])) if last else None,
-            # What the reward learner did at each feedback session (pseudo-labels: distinct unlabeled pairs
-            # kept and their agreement with the true reward; train accuracy after the session's fit).
-            "sessions": [{k: s.get(k) for k in ("env_step", "labels_used", "pseudo_labels", "pseudo_label_accuracy",
-                                               "pseudo_label_candidates", "train_accuracy", "updates",
-                                               "reward_accuracy")} for s in sessions],
-        })
+        per_run.append(
+            {
+                **run,
+                # final_return / final_success: the final deterministic evaluation's (B-Pref); train_*: the
+                # mean of the last 5 training episodes (sampled actions), what final_* meant before.
+                **run_eval(evals),
+                "train_final_return": float(np.mean([r["episode_return"] for r in last])) if last else None,
+                "train_final_success": float(np.mean([r["success"] for r in last])) if last else None,
+                # What the reward learner did at each feedback session (pseudo-labels: distinct unlabeled pairs
+                # kept and their agreement with the true reward; train accuracy after the session's fit).
+                "sessions": [
+                    {
+                        k: s.get(k)
+                        for k in (
+                            "env_step",
+                            "labels_used",
+                            "pseudo_labels",
+                            "pseudo_label_accuracy",
+                            "pseudo_label_candidates",
+                            "teacher_train_accuracy",
+                            "train_accuracy",
+                            "updates",
+                            "reward_accuracy",
+                        )
+                    }
+                    for s in sessions
+                ],
+            }
+        )
     by_method: dict[str, dict] = {}
     stats = method_stats(per_run)
     for m in dict.fromkeys(r["method"] for r in per_run):
@@ -164,9 +199,19 @@ def _mean(values: list) -> float | None:
     return float(np.mean(kept)) if kept else None
 
 
-def bench_loop(env: str, methods: list[str], steps: int, budget: int | None, seeds: list[int], out: str | Path,
-               preset_name: str = "cpu", overrides: list[str] | None = None, jobs: int = 0,
-               show_progress: bool = True, runner: Runner | None = None) -> dict:
+def bench_loop(
+    env: str,
+    methods: list[str],
+    steps: int,
+    budget: int | None,
+    seeds: list[int],
+    out: str | Path,
+    preset_name: str = "cpu",
+    overrides: list[str] | None = None,
+    jobs: int = 0,
+    show_progress: bool = True,
+    runner: Runner | None = None,
+) -> dict:
     """Run every (method, seed) and write metrics.jsonl, summary.json, eval.png and curves.png into ``out``:
     in a local pool of ``jobs`` processes, or through ``runner`` (Ray). Runs that fail are named in
     the RuntimeError raised after the files are written from the runs that finished."""
@@ -193,8 +238,16 @@ def bench_loop(env: str, methods: list[str], steps: int, budget: int | None, see
     tmp = out / "metrics.jsonl.tmp"
     tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
     os.replace(tmp, out / "metrics.jsonl")
-    summary = {"env": env, "preset": preset_name, "steps": steps, "seeds": seeds, "jobs": jobs,
-               "threads_per_job": threads, "config": configs[0].as_dict(), **_summarise(records, results)}
+    summary = {
+        "env": env,
+        "preset": preset_name,
+        "steps": steps,
+        "seeds": seeds,
+        "jobs": jobs,
+        "threads_per_job": threads,
+        "config": configs[0].as_dict(),
+        **_summarise(records, results),
+    }
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2, default=str))
     os.replace(tmp, out / "summary.json")

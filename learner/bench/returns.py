@@ -92,11 +92,19 @@ def arm_config(study: Study, arm: Arm, seed: int, threads: int, device: str = "c
     return replace(cfg, loop=replace(cfg.loop, device=device))
 
 
+#: Loop fields added after journals existed, and the value that leaves a journaled run's fingerprint as it
+#: was (``fresh_teacher`` changes nothing for sac, pebble and surf, the arms journaled before it).
+_LATER_LOOP_FIELDS = {"fresh_teacher": True}
+
+
 def fingerprint(cfg: RunConfig) -> str:
     """What a journaled run must match to be reused: every config field (threads aside)."""
     d = cfg.as_dict()
     for where in ("threads", "device"):  # how and where a run computes, not what it computes
         d.get("loop", {}).pop(where, None)
+    for key, value in _LATER_LOOP_FIELDS.items():
+        if d.get("loop", {}).get(key) == value:
+            del d["loop"][key]
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
