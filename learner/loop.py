@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.beliefs import report_beliefs
 from learner.config import RunConfig, schedule_updates
 from learner.device import resolve_device
 from learner.envs import make_env
@@ -41,6 +40,7 @@ from learner.teachers import (
 )
 from learner.types import PairBatch, concat_pairs
 from learner.unsup import StateEntropyReward
+from learner.watch import report_fit
 
 METHODS = ("sac", "pebble", "pl", "surf", "cr", "fixmatch", "ns", "strapper", "strapper-paper")
 
@@ -224,16 +224,16 @@ class Learner:
         """Fit the reward ensemble on the labels so far with the configured method, then relabel."""
         args, kwargs = self._fit_args()
         fit = train_reward(self.cfg.loop.method, self.reward_model, *args, self.rng, **kwargs)
-        return self._fitted(fit, self.unfitted, len(args[1]))
+        return self._fitted(fit, self.unfitted, len(args[1]), args[2])
 
-    def _fitted(self, fit: dict, n_answers: int, n_labels: int) -> dict:
-        """After a fit on ``n_labels`` answers: relabel the buffer, measure held-out accuracy, count, tell a
-        belief sink (``learner.beliefs``); the feedback record's info (``labels_used``: the labels it saw)."""
+    def _fitted(self, fit: dict, n_answers: int, n_labels: int, unlabeled: PairBatch | None = None) -> dict:
+        """After a fit on ``n_labels`` answers (and ``unlabeled`` pairs): relabel the buffer, measure held-out
+        accuracy, count, tell a watching sink (``learner.watch``); the feedback record's info."""
         self.buffer.relabel(self.reward_model.predict)
         held = self.buffer.sample_pairs(self.cfg.loop.eval_pairs, self.cfg.loop.segment_length, self.rng)
         self.last_accuracy = self.reward_model.accuracy(held, self.oracle.label(held))
         self.fits += 1
-        report_beliefs(self)
+        report_fit(self, fit, unlabeled)
         self.unfitted = max(0, self.unfitted - n_answers)
         return {**fit, "reward_accuracy": self.last_accuracy, "labels_used": n_labels,
                 "labels_withdrawn": self.labels_withdrawn}
@@ -244,13 +244,13 @@ class Learner:
         if job is not None and job.done:
             self._fit_job = None
             self.reward_model = job.model
-            return self._fitted(job.result(), job.n_answers, job.n_labels)
+            return self._fitted(job.result(), job.n_answers, job.n_labels, job.unlabeled)
         if due and job is None:
             args, kwargs = self._fit_args()
             seed = int(self.rng.integers(2**31))  # its own RNG: the loop's stays on this thread
             self._fit_job = BackgroundFit(self.reward_model, self.unfitted, self.cfg.loop.method, *args,
                                           np.random.default_rng(seed), **kwargs)  # fmt: skip
-            self._fit_job.n_labels = len(args[1])
+            self._fit_job.n_labels, self._fit_job.unlabeled = len(args[1]), args[2]
         return None
 
     def _feedback(self) -> None:

@@ -1,7 +1,9 @@
 """Metrics sinks: where the learner's records go (a JSONL file headless, SQL rows from the app).
 
-A sink may also take the reward model's beliefs about the pairs it asked (``BeliefSink.write_beliefs``,
-what the research view draws under each clip); the loop computes them only for a sink that has it.
+A sink may also watch the fits (``learner.watch``): take the reward model's beliefs about the pairs it asked
+(``BeliefSink.write_beliefs``, what the research view draws under each clip) and a sample of the pseudo-labels
+a self-training fit kept (``PseudoLabelSink.write_pseudo_labels``, rendered for the research view); the loop
+computes either only for a sink that has the method.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from pathlib import Path
 from typing import NamedTuple, Protocol
 
 import numpy as np
+
+from learner.types import PairBatch
 
 
 class MetricsSink(Protocol):
@@ -37,6 +41,32 @@ class BeliefSink(Protocol):
     """Takes one fit's ``Beliefs`` (the app stores them per pair; nothing headless needs them)."""
 
     def write_beliefs(self, beliefs: Beliefs) -> None: ...
+
+
+class PseudoLabels(NamedTuple):
+    """A sample of the pseudo-labels one self-training fit kept, in the learner's order, cut to the steps a
+    teacher judges, with the physics states that render them (``learner.watch.pseudo_label_sample``)."""
+
+    pairs: PairBatch  # N pairs of H steps, ``states`` included (clips); never shown to an annotator
+    p_teacher: np.ndarray  # (N,) float32 the teacher's soft label P[left ≻ right], what the student trained on
+    confidence: np.ndarray  # (N,) float32 max(P, 1 - P) of that label (kept: ≥ τ)
+    p_student: np.ndarray  # (N,) float32 the fitted model's ensemble-mean P[left ≻ right]
+    p_student_std: np.ndarray  # (N,) float32 its std across members
+    reward_mean: np.ndarray  # (N, 2, H) float32 the fitted model's per-step r̂ (as ``Beliefs``)
+    reward_std: np.ndarray  # (N, 2, H) float32
+    truth: np.ndarray  # (N,) float32 the simulator's y from true rewards: 1 left, 0 right, NaN a tie
+    kept: int  # pairs kept in that round (the sample is drawn from these)
+    candidates: int  # unlabeled pairs the round's teacher labeled
+    round: int  # the self-training round whose teacher made them (1: the first)
+    fit: int  # the learner's fit count (as ``Beliefs.fit``)
+    env_step: int
+
+
+class PseudoLabelSink(Protocol):
+    """Takes one fit's ``PseudoLabels``; ``pseudo_sample`` (optional, default ``learner.watch.SAMPLE``) says
+    how many it wants."""
+
+    def write_pseudo_labels(self, sample: PseudoLabels) -> None: ...
 
 
 class NullSink:
@@ -87,7 +117,7 @@ def jsonable(info: dict) -> dict:
             v = v.tolist()
         elif isinstance(v, np.generic):
             v = v.item()
-        if isinstance(v, (dict, list)) and k in ("iterations", "teacher_fit"):
-            continue  # nested per-round detail stays out of the flat metrics stream
+        if k == "pseudo_kept" or (isinstance(v, (dict, list)) and k in ("iterations", "teacher_fit")):
+            continue  # nested per-round detail and the kept pairs' indices stay out of the flat metrics stream
         out[k] = nan_to_none(v) if isinstance(v, float) else v
     return out

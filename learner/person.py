@@ -70,6 +70,7 @@ class BackgroundFit:
         self.model = copy.deepcopy(model)
         self.n_answers = n_answers  # answers this fit covers: the loop's ``unfitted`` drops by this much
         self.n_labels = 0  # labels it trains on (set by the loop)
+        self.unlabeled = None  # the unlabeled pairs it trains on (set by the loop: the pseudo-label sample's source)
         self.info: dict | None = None
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, args=args, kwargs=kwargs, name="reward-fit",

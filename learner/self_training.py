@@ -11,7 +11,7 @@ Eq. peerloss literally whatever they say.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -25,6 +25,16 @@ from learner.unlabeled import PairSet
 
 #: Pairs per no-grad chunk when a teacher pseudo-labels the unlabeled set.
 _LABEL_CHUNK = 256
+
+
+class KeptPseudoLabels(NamedTuple):
+    """The pseudo-labels the last round's student trained on (``self_train``'s ``pseudo_kept``; what a watching
+    sink samples, ``learner.watch``)."""
+
+    index: np.ndarray  # (K,) int64 rows of the fit's unlabeled set kept at τ
+    p: np.ndarray  # (K,) float32 the teacher's soft label P[left ≻ right] of each (on its augmented view)
+    round: int  # the self-training round that kept them (1: the first)
+    candidates: int  # unlabeled pairs that teacher labeled
 
 
 @torch.inference_mode()
@@ -53,7 +63,7 @@ def self_train(model: RewardEnsemble, data: FitData, cfg: SemiConfig, rng: np.ra
     """Fit a teacher on D_L, then rounds of: pseudo-label D_U, train a student on D_L ∪ D_U^k, hand over."""
     teacher_fit = fit(model, data, rng)
     account = unlabeled_set(model, data, cfg, rng)
-    teacher, rounds, conf = model, [], np.zeros(0)
+    teacher, rounds, conf, kept_last = model, [], np.zeros(0), None
     crop = crop_weights(data, cfg, rng, model.device)  # STRAPPER keeps SURF's crops of labeled pairs
     metrics: dict[str, Any] = dict(teacher_fit)
     for _ in range(cfg.semi_iterations):
@@ -96,9 +106,11 @@ def self_train(model: RewardEnsemble, data: FitData, cfg: SemiConfig, rng: np.ra
         rounds.append({"pseudo_labels": len(kept), "pseudo_label_accuracy": correct["pseudo_label_accuracy"],
                        "teacher_checksum": before, "student_checksum": checksum(student), **metrics})  # fmt: skip
         teacher = student  # the student of round k is the teacher of round k+1
+        kept_last = KeptPseudoLabels(kept.astype(np.int64), p[kept].astype(np.float32), len(rounds), len(p))
     if teacher is not model:
         model.load_state_dict(teacher.state_dict())
-    return {**metrics, **account.report(conf), "teacher_fit": teacher_fit, "iterations": rounds}
+    return {**metrics, **account.report(conf), "teacher_fit": teacher_fit, "iterations": rounds,
+            "pseudo_kept": kept_last}  # fmt: skip
 
 
 def ns(model, data, cfg, rng) -> dict:

@@ -162,8 +162,9 @@ def train_reward(
     per fit (None: PEBBLE's early stop). Returns ``fit``'s metrics plus ``pseudo_labels`` (distinct
     unlabeled pairs kept at τ: for pl/surf/fixmatch at least once during the fit, for ns/strapper(-paper)
     in the last round), ``pseudo_label_accuracy`` (against the oracle), ``pseudo_label_candidates``,
-    ``confidence_hist`` / ``confidence_bins`` and, for ns and strapper(-paper), ``teacher_fit`` and per-round
-    ``iterations``. ``on_update`` is called after every minibatch update (learning curves).
+    ``confidence_hist`` / ``confidence_bins`` and, for ns and strapper(-paper), ``teacher_fit``, per-round
+    ``iterations`` and ``pseudo_kept`` (the last round's kept pairs: ``self_training.KeptPseudoLabels``).
+    ``on_update`` is called after every minibatch update (learning curves).
     """
     if method not in METHODS:
         raise ValueError(f"unknown reward-learning method {method!r}; valid: {', '.join(sorted(METHODS))}")
