@@ -43,6 +43,10 @@ class BeliefSink(Protocol):
     def write_beliefs(self, beliefs: Beliefs) -> None: ...
 
 
+#: Pseudo-labels per fit a ``PseudoLabelSink`` gets unless it says how many it wants (``pseudo_sample``).
+PSEUDO_SAMPLE = 20
+
+
 class PseudoLabels(NamedTuple):
     """A sample of the pseudo-labels one self-training fit kept, in the learner's order, cut to the steps a
     teacher judges, with the physics states that render them (``learner.watch.pseudo_label_sample``)."""
@@ -63,8 +67,8 @@ class PseudoLabels(NamedTuple):
 
 
 class PseudoLabelSink(Protocol):
-    """Takes one fit's ``PseudoLabels``; ``pseudo_sample`` (optional, default ``learner.watch.SAMPLE``) says
-    how many it wants."""
+    """Takes one fit's ``PseudoLabels``; ``pseudo_sample`` (optional, default :data:`PSEUDO_SAMPLE`) says how
+    many it wants."""
 
     def write_pseudo_labels(self, sample: PseudoLabels) -> None: ...
 

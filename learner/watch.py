@@ -16,14 +16,11 @@ from typing import Any
 import numpy as np
 
 from learner.beliefs import pair_beliefs, report_beliefs
-from learner.metrics import PseudoLabels
+from learner.metrics import PSEUDO_SAMPLE, PseudoLabels
 from learner.reward_model import RewardEnsemble
 from learner.self_training import KeptPseudoLabels
 from learner.types import PairBatch
 from learner.unlabeled import pair_truth
-
-#: Pseudo-labels per fit a sink gets unless it says how many it wants (``pseudo_sample``).
-SAMPLE = 20
 
 Learner = Any  # learner.loop.Learner, which imports this module (no import back: tests/test_layout.py)
 
@@ -46,7 +43,7 @@ def report_pseudo_labels(learner: Learner, fit: dict, unlabeled: PairBatch | Non
     Costs go into ``learner.timings`` (``pseudo_sample``, ``pseudo_sample_write``). Returns what was written."""
     kept = fit.pop("pseudo_kept", None)
     write = getattr(learner.sink, "write_pseudo_labels", None)
-    n = int(getattr(learner.sink, "pseudo_sample", SAMPLE))
+    n = int(getattr(learner.sink, "pseudo_sample", PSEUDO_SAMPLE))
     if write is None or kept is None or unlabeled is None or n <= 0 or not len(kept.index):
         return None
     t0 = time.perf_counter()

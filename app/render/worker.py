@@ -1,6 +1,11 @@
 """The render worker process: claims pending pairs from SQL under an expiring lease, renders both clips
 and marks the pair ready, keeping ``render_ahead`` pairs ready beyond those annotators hold.
 
+Pairs nobody labels (``labels_wanted = 0``: pseudo-label samples, oracle pairs a researcher asked to see)
+are rendered for researchers: after every pair people wait for, of any run, and also while the
+render-ahead budget is full (they are not part of it). A person's pair arriving meanwhile waits at most
+for the one research pair in hand.
+
 Status: pending -> rendering (leased to one worker) -> ready | failed. A worker that dies mid-render
 leaves its lease to run out; the next worker's claim takes the pair again (RELIABILITY 10-11).
 """
@@ -30,6 +35,8 @@ from app.store.models import Pair, Run
 from app.store.payload import decode_payload
 
 CANDIDATES = 8
+#: Pairs only researchers watch: nobody labels them (gold copies are born ready, never pending).
+RESEARCH = Pair.labels_wanted == 0
 
 
 def default_worker_id() -> str:
@@ -60,19 +67,22 @@ def _running_runs():
     return Pair.run_id.in_(select(Run.id).where(Run.status == "running"))
 
 
-def _claimable(now: datetime, max_attempts: int):
+def _claimable(now: datetime, max_attempts: int, research_only: bool = False):
     expired = and_(Pair.render_status == "rendering", Pair.render_lease_until < now)
-    return and_(or_(Pair.render_status == "pending", expired), Pair.render_attempts < max_attempts, _running_runs())
+    # A research pair's run may have ended: a researcher still watches it (a finished run's last sample).
+    whose = RESEARCH if research_only else or_(_running_runs(), RESEARCH)
+    return and_(or_(Pair.render_status == "pending", expired), Pair.render_attempts < max_attempts, whose)
 
 
 def claim_pair(
-    session: Session, worker: str, now: datetime, lease_s: float, max_attempts: int = 3
+    session: Session, worker: str, now: datetime, lease_s: float, max_attempts: int = 3, research_only: bool = False
 ) -> str | None:
-    """Lease the oldest pending (or expired) pair to ``worker``; one conditional UPDATE decides who wins."""
+    """Lease the oldest pending (or expired) pair people wait for to ``worker``, else the oldest research pair
+    (only those with ``research_only``); one conditional UPDATE decides who wins."""
     wanted = (
         select(Pair.id)
-        .where(_claimable(now, max_attempts))
-        .order_by(Pair.created_at, Pair.id)
+        .where(_claimable(now, max_attempts, research_only))
+        .order_by(case((RESEARCH, 1), else_=0), Pair.created_at, Pair.id)
         .limit(CANDIDATES)
     )
     if session.get_bind().dialect.name == "postgresql":
@@ -81,7 +91,7 @@ def claim_pair(
     for pair_id in session.exec(wanted).scalars().all():
         won = session.exec(
             update(Pair)
-            .where(Pair.id == pair_id, _claimable(now, max_attempts))
+            .where(Pair.id == pair_id, _claimable(now, max_attempts, research_only))
             .values(
                 render_status="rendering",
                 render_lease_until=until,
@@ -206,11 +216,11 @@ def run_worker(
 
 
 def next_claim(session: Session, cfg: WorkerConfig, now: datetime) -> str | None:
-    """Fail exhausted leases, then claim a pair unless K ready pairs already wait for annotators."""
+    """Fail exhausted leases, then claim a pair; only a research pair while K ready pairs already wait for
+    annotators."""
     fail_exhausted(session, now, cfg.max_attempts)
-    if ready_backlog(session, now) >= cfg.render_ahead:
-        return None
-    return claim_pair(session, cfg.worker_id, now, cfg.lease_s, cfg.max_attempts)
+    full = ready_backlog(session, now) >= cfg.render_ahead
+    return claim_pair(session, cfg.worker_id, now, cfg.lease_s, cfg.max_attempts, research_only=full)
 
 
 @click.command("render-worker")

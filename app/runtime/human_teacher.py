@@ -51,22 +51,10 @@ from app.config import utcnow
 from app.runtime.withdrawals import withdrawn_pairs
 from app.store.engine import transact
 from app.store.models import Label, Pair, Run
-from app.store.payload import decode_payload, encode_payload
+from app.store.payload import decode_payload, encode_payload, pair_arrays
 from learner.types import CHOICE_TO_Y, PairBatch, SegmentBatch, y_to_choice
 
 SETTLE_MARGIN_S = 1.0  # clock slack on top of the undo window before a human answer is final
-
-
-def pair_arrays(pairs: PairBatch, i: int) -> dict[str, np.ndarray]:
-    """The payload arrays of pair ``i`` (``app.store.payload`` keys)."""
-    out: dict[str, np.ndarray] = {}
-    for side, seg in (("left", pairs.left), ("right", pairs.right)):
-        out[f"{side}_obs"] = np.asarray(seg.obs[i], np.float32)
-        out[f"{side}_actions"] = np.asarray(seg.actions[i], np.float32)
-        out[f"{side}_true_rewards"] = np.asarray(seg.true_rewards[i], np.float32)
-        states = seg.states[i] if seg.states is not None else np.zeros((seg.obs.shape[1], 0))
-        out[f"{side}_states"] = np.asarray(states, np.float64)
-    return out
 
 
 def content_id(run_id: str, arrays: dict[str, np.ndarray], salt: int = 0) -> str:
@@ -186,7 +174,10 @@ class SQLTeacher:
         otherwise), so the learner does not wait forever for a pair nobody can be shown."""
         with Session(self.engine) as s:
             failed = s.exec(
-                select(Pair.id, Pair.meta).where(Pair.run_id == self.run_id, Pair.render_status == "failed")
+                # labels_wanted > 0: a research pair (a pseudo-label's, an oracle pair shown to a researcher)
+                # whose clips failed was never asked of anyone
+                select(Pair.id, Pair.meta).where(Pair.run_id == self.run_id, Pair.render_status == "failed",
+                                                 Pair.labels_wanted > 0)  # fmt: skip
             ).all()
         out = []
         for pid, meta in failed:

@@ -80,7 +80,7 @@ def belief_of(s: Session, pair_id: str) -> PairBelief | None:
     return s.exec(q).scalars().first()
 
 
-def _true_strips(pair: Pair) -> dict[str, list[float]] | None:
+def true_strips(pair: Pair) -> dict[str, list[float]] | None:
     """The simulator's per-step reward of both clips, if the pair stores it (imports may not)."""
     arrays = decode_payload(pair.payload)
     left, right = arrays.get("left_true_rewards"), arrays.get("right_true_rewards")
@@ -117,5 +117,5 @@ def pair_view(s: Session, pair_id: str, names: dict[int, str]) -> dict | None:
         "belief": None if belief is None else {
             "fit": belief.fit, "env_step": belief.env_step, "p_left": round(belief.p_left, 4),
             "p_std": round(belief.p_std, 4), **decode_strips(belief.strips, belief.steps)},
-        "true_reward": _true_strips(pair), "labels": labels,
+        "true_reward": true_strips(pair), "labels": labels,
     }  # fmt: skip

@@ -28,7 +28,7 @@ from sqlalchemy import and_, exists, func, or_, select
 from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
-from app.store.models import Annotator, GoldServe, Label, LetIn, Pair, Retest, Run
+from app.store.models import PSEUDO_TEACHER, Annotator, GoldServe, Label, LetIn, Pair, Retest, Run
 from app.store.payload import decode_payload
 from learner.names import METAWORLD_ENVS
 
@@ -98,6 +98,8 @@ def make_gold(session: Session, pair: Pair, answer: str, now: datetime, by: str)
         raise ValueError(f"a gold answer is one of {', '.join(GOLD_ANSWERS)}")
     if pair.gold_answer is not None:
         raise ValueError("that pair is a gold pair already")
+    if (pair.meta or {}).get("teacher") == PSEUDO_TEACHER:
+        raise ValueError("a pseudo-label's pair is for researchers only: it is never shown to annotators")
     if pair.render_status != "ready" or not pair.left_clip or not pair.right_clip:
         raise ValueError("only a pair whose clips are ready can be gold")
     gold_id = gold_id_of(pair)

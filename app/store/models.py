@@ -5,7 +5,8 @@ Ids of runs and pairs are strings.
 Other parts rely on these names: the human teacher writes ``Pair`` rows and reads ``Label`` rows, the
 render worker fills the ``render_*`` and ``*_clip`` fields, the learner's metrics sink inserts
 ``Metric`` rows and its STRAPPER step writes ``PseudoLabelRound`` / ``PseudoLabel`` rows; after each fit it
-writes ``PairBelief`` rows (``app.store.beliefs``), which only researchers' routes read.
+writes ``PairBelief`` rows (``app.store.beliefs``) and, after a self-training fit, ``PseudoSample`` rows with their
+``Pair`` rows (``app.store.pseudo``), which only researchers' routes read.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from sqlmodel import Field, SQLModel
 from app.config import utcnow
 
 TEACHERS = ("human", "oracle", "mixed")
+PSEUDO_TEACHER = "pseudo"  # Pair.meta["teacher"] of a pseudo-label's pair (app.store.pseudo): nobody labels it
 RUN_STATUSES = ("created", "running", "stopped", "finished", "failed")
 RENDER_STATUSES = ("pending", "rendering", "ready", "failed", "imported")
 CHOICES = ("left", "right", "equal", "skip")
@@ -284,6 +286,33 @@ class PairBelief(SQLModel, table=True):
     steps: int  # H, the strips' length
     strips: bytes = Field(sa_column=Column(LargeBinary, nullable=False))
     """float16 ``(4, H)``: left mean, left std, right mean, right std of r̂ per step (``beliefs.encode_strips``)."""
+    created_at: datetime = Field(default_factory=utcnow)
+
+
+class PseudoSample(SQLModel, table=True):
+    """One pseudo-label of a fit's watched sample (``learner.metrics.PseudoLabels``): its pair is a ``Pair`` row
+    (``meta.teacher = "pseudo"``, ``labels_wanted = 0``) that the render workers render and no queue serves.
+    Versioned by ``fit``; ``app.store.pseudo`` keeps a run's newest ``KEEP_FITS`` fits. Researchers only."""
+
+    __tablename__ = "pseudo_samples"
+    __table_args__ = (Index("ix_pseudo_samples_run_fit", "run_id", "fit"),)  # a run's newest fit; pruning
+
+    id: int | None = Field(default=None, primary_key=True)
+    run_id: str = Field(foreign_key="runs.id")
+    pair_id: str = Field(foreign_key="pairs.id", unique=True)
+    fit: int  # the learner's fit count that made it; higher is newer
+    env_step: int
+    round: int  # the self-training round whose teacher labeled it (1: the first)
+    p_teacher: float  # the teacher's soft label P[left ≻ right] (what the student trained on)
+    confidence: float  # max(P, 1 - P) of that label
+    p_student: float  # the fitted model's ensemble-mean P[left ≻ right]
+    p_student_std: float
+    truth: float | None = None  # the simulator's y from true rewards: 1 left, 0 right; None a tie
+    kept: int  # pseudo-labels kept in that round, the sample drawn from them
+    candidates: int  # unlabeled pairs that round's teacher labeled
+    steps: int  # H, the strips' length
+    strips: bytes = Field(sa_column=Column(LargeBinary, nullable=False))
+    """The fitted model's r̂ per step, as ``PairBelief.strips`` (``beliefs.encode_strips``)."""
     created_at: datetime = Field(default_factory=utcnow)
 
 

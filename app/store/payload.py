@@ -10,6 +10,8 @@ import io
 
 import numpy as np
 
+from learner.types import PairBatch
+
 SIDES = ("left", "right")
 FIELDS = ("obs", "actions", "true_rewards", "states")
 
@@ -28,3 +30,15 @@ def decode_payload(blob: bytes) -> dict[str, np.ndarray]:
     """Unpack bytes made by ``encode_payload``; never unpickles."""
     with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
         return {k: npz[k] for k in npz.files}
+
+
+def pair_arrays(pairs: PairBatch, i: int) -> dict[str, np.ndarray]:
+    """The payload arrays of the learner's pair ``i`` (the keys above; no states: an empty ``(H, 0)``)."""
+    out: dict[str, np.ndarray] = {}
+    for side, seg in (("left", pairs.left), ("right", pairs.right)):
+        out[f"{side}_obs"] = np.asarray(seg.obs[i], np.float32)
+        out[f"{side}_actions"] = np.asarray(seg.actions[i], np.float32)
+        out[f"{side}_true_rewards"] = np.asarray(seg.true_rewards[i], np.float32)
+        states = seg.states[i] if seg.states is not None else np.zeros((seg.obs.shape[1], 0))
+        out[f"{side}_states"] = np.asarray(states, np.float64)
+    return out

@@ -12,7 +12,9 @@ Records (``learner.metrics.MetricsSink``) and what each writes, in one short tra
   learner had already been given and has now dropped, RELIABILITY 30).
 
 Beside records, ``write_beliefs`` (``learner.metrics.BeliefSink``) stores a fit's beliefs per pair
-(``app.store.beliefs``: ``PairBelief`` rows, the newest fits kept).
+(``app.store.beliefs``: ``PairBelief`` rows, the newest fits kept) and ``write_pseudo_labels``
+(``learner.metrics.PseudoLabelSink``) a self-training fit's sample of ``pseudo_sample`` kept pseudo-labels
+(``app.store.pseudo``: pairs the render workers render and no annotator is given).
 
 Any record carrying ``outstanding`` updates ``waiting_labels``. Values are plain numbers: NaN becomes
 NULL. The sink never raises on a busy database for long: ``db.transact`` retries "database is locked".
@@ -29,9 +31,10 @@ from sqlmodel import Session
 
 from app.config import utcnow
 from app.store import beliefs as belief_rows
+from app.store import pseudo as pseudo_rows
 from app.store.engine import transact
 from app.store.models import Metric, PseudoLabelRound, Run
-from learner.metrics import Beliefs
+from learner.metrics import PSEUDO_SAMPLE, Beliefs, PseudoLabels
 
 DEFAULT_THRESHOLD = 0.99  # learner.semi's default τ when a record does not say
 
@@ -56,8 +59,10 @@ class SQLSink:
         run_id: str,
         clock: Callable[[], datetime] = utcnow,
         threshold: float = DEFAULT_THRESHOLD,
+        pseudo_sample: int = PSEUDO_SAMPLE,
     ):
         self.engine, self.run_id, self.clock, self.threshold = engine, run_id, clock, threshold
+        self.pseudo_sample = pseudo_sample  # kept pseudo-labels per fit the research view gets (rendered each)
 
     def write(self, record: dict) -> None:
         """Store one record (see the module docstring)."""
@@ -66,6 +71,11 @@ class SQLSink:
     def write_beliefs(self, beliefs: Beliefs) -> None:
         """Store one fit's beliefs about the run's pairs (``app.store.beliefs.write_beliefs``)."""
         transact(self.engine, belief_rows.write_beliefs, self.run_id, beliefs, self.clock())
+
+    def write_pseudo_labels(self, sample: PseudoLabels) -> None:
+        """Store one fit's pseudo-label sample, its pairs queued for rendering (``app.store.pseudo``)."""
+        blobs = pseudo_rows.payloads(sample)  # compressed outside the transaction
+        transact(self.engine, pseudo_rows.write_pseudo_labels, self.run_id, sample, blobs, self.clock())
 
     def progress(
         self,

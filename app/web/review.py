@@ -2,8 +2,10 @@
 
 Researchers only (every route, as ``app.web.research``): the per-step reward strips and P of a pair
 (``app.store.beliefs.pair_view``), one page of a run's answers sorted by model–person disagreement or
-ensemble spread (``app.store.review``), and excluding one answer (``app.store.users.exclude_label``). Making
-a pair gold from a row is ``POST /api/runs/<run_id>/gold`` of the research blueprint.
+ensemble spread (``app.store.review``), excluding one answer (``app.store.users.exclude_label``), the clips of
+an oracle pair on request (``app.store.research_clips``) and the newest pseudo-label sample
+(``app.store.pseudo``). Making a pair gold from a row is ``POST /api/runs/<run_id>/gold`` of the research
+blueprint.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 from flask import Blueprint, abort, jsonify, render_template, request
 from sqlalchemy import select
 
-from app.store import beliefs, db, review, runs, users
+from app.store import beliefs, db, pseudo, research_clips, review, runs, users
 from app.store.models import Annotator
 from app.web import auth
 from app.web.inputs import int_arg
@@ -68,10 +70,35 @@ def pair_beliefs(pair_id: str):
     view = beliefs.pair_view(sess, pair_id, names)
     if view is None:
         abort(404, "no such pair")
+    return jsonify(_clip_urls(view))
+
+
+@bp.post("/api/review/pairs/<pair_id>/render")
+def render_pair(pair_id: str):
+    """Queue the clips of a pair nobody labels (an oracle run's) for the render workers: 202."""
+    try:
+        return jsonify(db.write(research_clips.request_render, pair_id)), 202
+    except LookupError as exc:
+        abort(404, str(exc))
+    except ValueError as exc:
+        abort(409, str(exc))
+
+
+@bp.get("/api/review/<run_id>/pseudo")
+def pseudo_labels(run_id: str):
+    """The run's newest pseudo-label sample (``app.store.pseudo.pseudo_view``) with the clips' researcher URLs."""
+    view = pseudo.pseudo_view(db.session(), run_id)
+    for row in view["pairs"]:
+        _clip_urls(row)
+    return jsonify(view)
+
+
+def _clip_urls(view: dict) -> dict:
+    """``left_clip`` / ``right_clip`` file names as the researchers' ``left_url`` / ``right_url``."""
     for side in ("left", "right"):
         name = view.pop(f"{side}_clip")
         view[f"{side}_url"] = f"/media/{name}" if name else None
-    return jsonify(view)
+    return view
 
 
 @bp.post("/api/labels/<int:label_id>/exclude")

@@ -5,9 +5,9 @@ import pytest
 
 from learner.beliefs import pair_beliefs
 from learner.loop import Learner
+from learner.metrics import PSEUDO_SAMPLE as SAMPLE
 from learner.metrics import ListSink, PseudoLabels
 from learner.unlabeled import pair_truth
-from learner.watch import SAMPLE
 from tests.learner.test_beliefs import BeliefListSink
 from tests.learner.test_loop import tiny
 

@@ -168,6 +168,34 @@ def test_a_stopped_runs_pairs_neither_fill_the_budget_nor_go_first(db):
     assert transact(engine, next_claim, cfg, NOW) is None  # nothing of the stopped run is rendered
 
 
+def test_research_pairs_come_after_peoples_and_do_not_wait_for_the_budget(db):
+    """Pairs nobody labels (pseudo-label samples, oracle pairs a researcher opened) render last, whatever the
+    render-ahead budget, and also for a run that has ended."""
+    _, engine = db
+    with Session(engine) as s:
+        s.add(Run(id="done", env="walker_walk", method="strapper", status="finished"))
+        s.flush()
+        for pid, run, t, wanted in [("research-old", "run1", 0, 0), ("person-1", "run1", 5, 1),
+                                    ("research-done", "done", 1, 0), ("person-done", "done", 2, 1),
+                                    ("person-2", "run1", 9, 1)]:  # fmt: skip
+            s.add(Pair(id=pid, run_id=run, env="walker_walk", segment_length=50, payload=b"", labels_wanted=wanted,
+                       created_at=NOW + timedelta(seconds=t)))  # fmt: skip
+        s.commit()
+    cfg = WorkerConfig(render_ahead=1, worker_id="w")
+    assert transact(engine, next_claim, cfg, NOW) == "person-1"  # the older research pair waits
+    with Session(engine) as s:
+        s.get(Pair, "person-1").render_status = "ready"  # K met: one ready pair nobody holds
+        s.commit()
+    assert transact(engine, next_claim, cfg, NOW) == "research-old"  # not person-2: the budget is full
+    assert transact(engine, next_claim, cfg, NOW) == "research-done"  # a finished run's research pair
+    assert transact(engine, next_claim, cfg, NOW) is None  # person-2 waits for the budget, person-done for ever
+    with Session(engine) as s:
+        s.get(Pair, "person-1").labels_count = 1  # answered: below K again
+        s.commit()
+    assert transact(engine, next_claim, cfg, NOW) == "person-2"
+    assert transact(engine, next_claim, cfg, NOW) is None
+
+
 def test_bad_payload_fails_after_max_attempts(db, tmp_path):
     url, engine = db
     add_pairs(engine, 1, payload=b"not an npz")

@@ -10,20 +10,51 @@ import pytest
 from sqlalchemy import select
 from sqlmodel import Session
 
-from app.store.models import Label, PseudoLabel, PseudoLabelRound
+from app.store.models import Label, Pair, PseudoLabel, PseudoLabelRound, PseudoSample
 from app.store.sql_sink import SQLSink
 from app.web.media import clip_token
-from learner.metrics import Beliefs
-from tests.app.conftest import H, account_id, shown_choice
+from learner.metrics import Beliefs, PseudoLabels
+from learner.types import PairBatch, SegmentBatch
+from tests.app.conftest import H, account_id, pair_arrays, shown_choice
 
 #: Values planted in the beliefs and pseudo-labels: none of them may reach an annotator.
 P_LEFT, P_STD, STRIP, PSEUDO_P, PSEUDO_ACC = 0.8642, 0.0731, 0.3701, 0.9876, 0.4321
+TEACHER_P, STUDENT_P = 0.9135, 0.6248  # the watched sample's (its pairs rendered like any pair)
 MARKERS = ("p_left", "p_std", "p_shown", "strip", "belief", "_mean", "_std", "pseudo", "disagreement",
-           "true_reward", "0.864", "0.073", "0.370", "0.987", "0.432")  # fmt: skip
+           "true_reward", "0.864", "0.073", "0.370", "0.987", "0.432", "0.913", "0.624", "-ps-",
+           "confidence", "p_teacher", "p_student", "agrees")  # fmt: skip
+
+
+def pseudo_sample(n: int = 3, fit: int = 1) -> PseudoLabels:
+    """A fit's sample of ``n`` pseudo-labels, the teacher wrong on the first (the simulator prefers right)."""
+    rng = np.random.default_rng(7)
+    arrays = [pair_arrays(rng) for _ in range(n)]
+
+    def side(name: str) -> SegmentBatch:
+        return SegmentBatch(*(np.stack([a[f"{name}_{k}"] for a in arrays]) for k in ("obs", "actions", "true_rewards")),
+                            np.arange(n, dtype=np.int64), np.stack([a[f"{name}_states"] for a in arrays]))  # fmt: skip
+
+    return PseudoLabels(PairBatch(side("left"), side("right")), np.full(n, TEACHER_P, np.float32),
+                        np.full(n, TEACHER_P, np.float32), np.full(n, STUDENT_P, np.float32),
+                        np.full(n, P_STD, np.float32), np.full((n, 2, H), STRIP, np.float32),
+                        np.full((n, 2, H), STRIP, np.float32), np.array([0.0] + [1.0] * (n - 1), np.float32),
+                        kept=30, candidates=90, round=1, fit=fit, env_step=900)  # fmt: skip
+
+
+def render_all_pseudo(engine) -> list[str]:
+    """Mark the sample's pairs rendered (clips a.mp4 / b.mp4), as a render worker would; returns their ids."""
+    with Session(engine) as s:
+        ids = list(s.exec(select(PseudoSample.pair_id)).scalars())
+        for pid in ids:
+            p = s.get(Pair, pid)
+            p.render_status, p.left_clip, p.right_clip, p.fps = "ready", "a.mp4", "b.mp4", 30
+        s.commit()
+    return ids
 
 
 def plant(engine, ids: list[str], run_id: str = "run1") -> None:
-    """Beliefs of fit 1 about ``ids`` and one pseudo-label round, as the learner's sink writes them."""
+    """Beliefs of fit 1 about ``ids``, one pseudo-label round and a rendered pseudo-label sample, as the learner's
+    sink writes them (and a render worker renders them)."""
     n = len(ids)
     SQLSink(engine, run_id).write_beliefs(Beliefs(
         ids, np.full((n, 2, H), STRIP, np.float32), np.full((n, 2, H), STRIP, np.float32),
@@ -34,6 +65,8 @@ def plant(engine, ids: list[str], run_id: str = "run1") -> None:
         s.flush()
         s.add(PseudoLabel(round_id=rnd.id, segment_ref="1:2", prob_left=PSEUDO_P, passed=True))
         s.commit()
+    SQLSink(engine, run_id).write_pseudo_labels(pseudo_sample())
+    render_all_pseudo(engine)
 
 
 def _path(rule, values: dict[str, str]) -> str:
@@ -117,6 +150,52 @@ def test_a_researcher_reviews_makes_gold_and_excludes_from_a_row(app, client_as,
         s.commit()
         oid = s.exec(select(Label.id).where(Label.source == "oracle")).scalar_one()
     assert send(res, f"/api/labels/{oid}/exclude").status_code == 409
+
+
+def test_pseudo_label_pairs_are_never_offered_to_annotators(client_as, add_pairs, engine, send):
+    (pid,) = add_pairs(1)
+    plant(engine, [pid])  # three rendered pseudo-label pairs beside the one ordinary pair
+    ann = client_as("annotator")
+    assert ann.get("/api/me/progress").get_json()["queue_left"] == 1
+    got = ann.get("/api/pairs/next").get_json()
+    assert got["pair_id"] == pid and send(ann, f"/api/pairs/{pid}/label", {"choice": "left"}).status_code == 201
+    assert ann.get("/api/pairs/next").status_code == 204  # ready pairs remain, none of them for people
+    assert ann.get("/api/me/progress").get_json()["queue_left"] == 0
+    why = ann.get("/api/queue/why").get_data(as_text=True)
+    assert "being prepared" not in why and not [m for m in MARKERS if m in why]
+    for ps in render_all_pseudo(engine):  # nor can one be answered by its id
+        r = send(ann, f"/api/pairs/{ps}/label", {"choice": "left"})
+        assert r.status_code in (404, 409) and not [m for m in MARKERS if m in r.get_data(as_text=True)]
+    res = client_as("researcher")
+    view = res.get("/api/review/run1/pseudo").get_json()
+    assert (view["fit"], view["kept"], view["disagree"], view["agree"], view["rendered"]) == (1, 30, 1, 2, 3)
+    first = view["pairs"][0]
+    assert first["agrees"] is False and first["teacher_choice"] == "left" and first["truth"] == "right"
+    assert first["left_url"] == "/media/a.mp4" and first["p_student"] == pytest.approx(STUDENT_P, abs=1e-4)
+    made = send(res, "/api/runs/run1/gold", {"pair_id": first["pair_id"], "answer": "right"})
+    assert made.status_code == 400 and "never shown to annotators" in made.get_json()["error"]
+    assert client_as("annotator").get("/api/review/run1/pseudo").status_code == 403
+
+
+def test_an_oracle_pair_is_rendered_on_a_researchers_request(client_as, add_pairs, engine, send):
+    (pid,) = add_pairs(1)
+    with Session(engine) as s:  # as the oracle teacher writes its pairs: never rendered, nobody's to label
+        p = s.get(Pair, pid)
+        p.render_status, p.labels_wanted, p.left_clip, p.right_clip = "imported", 0, None, None
+        s.commit()
+    res = client_as("researcher")
+    assert res.get(f"/api/review/pairs/{pid}").get_json()["render_status"] == "imported"
+    r = send(res, f"/api/review/pairs/{pid}/render")
+    assert r.status_code == 202 and r.get_json() == {"pair_id": pid, "render_status": "pending"}
+    assert res.get(f"/api/review/pairs/{pid}").get_json()["render_status"] == "pending"
+    assert send(res, "/api/review/pairs/nope/render").status_code == 404
+    assert send(res, f"/api/review/pairs/{pid}/render", csrf=False).status_code == 400
+    (human,) = add_pairs(1, ready=False)
+    with Session(engine) as s:
+        s.get(Pair, human).render_status = "failed"
+        s.commit()
+    assert send(res, f"/api/review/pairs/{human}/render").status_code == 409
+    assert send(client_as("annotator"), f"/api/review/pairs/{pid}/render").status_code == 403
 
 
 @pytest.mark.parametrize("query", ["sort=nope", "order=up", "gold=maybe", "page=0", "per_page=500", "page=x"])
