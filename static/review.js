@@ -1,7 +1,9 @@
 // Review of a run's labels: one page of answers sorted on the server (disagreement, spread, ...), the pair
-// of a row with the model's per-step reward under each clip, and per row "make gold" / "exclude".
+// of a row with the model's per-step reward under each clip (an oracle run's pair is rendered when opened),
+// per row "make gold" / "exclude", and the newest pseudo-label sample (static/pseudo.js).
 import { button } from "./ui.js";
 import { mountPair } from "./strips.js";
+import { mountPseudo } from "./pseudo.js";
 const $ = (id) => document.getElementById(id);
 const csrf = document.querySelector('meta[name="csrf-token"]').content;
 const PER_PAGE = 25;
@@ -11,6 +13,8 @@ let page = 1;
 let total = 0;
 let player = null;
 let selected = null; // pair id shown below the table
+let stopPseudo = null;
+let pseudoRun = null;
 
 async function api(method, url, body) {
   const headers = { "X-CSRFToken": csrf, Accept: "application/json" };
@@ -49,6 +53,21 @@ async function load() {
   fillAnnotators(data.annotators);
   $("review-table").tBodies[0].replaceChildren(...data.rows.map((row) => rowOf(run, row)));
   if (!selected && data.rows.length) showPair(data.rows[0].pair_id);
+  if (pseudoRun !== run) {
+    if (stopPseudo) stopPseudo();
+    pseudoRun = run;
+    stopPseudo = mountPseudo($("pseudo-grid"), $("pseudo-summary"), run, api, showPseudo);
+  }
+}
+
+// A pseudo-label's pair in the player, with the student's strips (it has no answers: nobody is shown it).
+function showPseudo(row) {
+  selected = null;
+  for (const tr of $("review-table").tBodies[0].rows) tr.classList.remove("selected");
+  if (player) player.destroy();
+  $("pair-title").textContent = `${row.pair_id} (pseudo-label: teacher ${row.teacher_choice}, simulator ${row.truth})`;
+  player = mountPair($("pair-view"), { ...row, labels: [] });
+  $("pair-title").scrollIntoView({ block: "start" });
 }
 
 function fillAnnotators(names) {
@@ -75,10 +94,11 @@ function rowOf(run, row) {
     `Pair ${row.pair_id} is gold with answer ${row.choice}.`));
   gold.disabled = !["left", "right"].includes(row.choice) || !row.ready || Boolean(row.gold_answer);
   gold.title = row.ready ? "Make the pair gold with this answer (learner's order): it then checks every annotator"
-    : "no clips rendered";
+    : "no clips rendered yet: Show renders them";
   const exclude = button(row.excluded ? "Excluded" : "Exclude", () => act(
     `/api/labels/${row.label_id}/exclude`, undefined, `Answer ${row.label_id} excluded; the learner is told.`));
   exclude.disabled = row.excluded || row.source !== "human";
+  if (row.source !== "human") exclude.title = "an oracle's answer is the run's teacher: it cannot be excluded";
   const show = button("Show", () => showPair(row.pair_id));
   actions.append(show, gold, exclude);
   tr.append(pair, cell(row.annotator), cell(NAMES[row.pressed] + (row.swapped ? " (swapped)" : "")),
@@ -97,11 +117,34 @@ async function act(url, body, ok) {
 async function showPair(pairId) {
   selected = pairId;
   for (const tr of $("review-table").tBodies[0].rows) tr.classList.toggle("selected", tr.dataset.pairId === pairId);
-  const { status, data } = await api("GET", `/api/review/pairs/${encodeURIComponent(pairId)}`);
+  let { status, data } = await api("GET", `/api/review/pairs/${encodeURIComponent(pairId)}`);
   if (status !== 200) return;
+  if (["imported", "failed", "pending", "rendering"].includes(data.render_status)) {
+    data = await rendered(pairId, data);
+    if (selected !== pairId) return; // another row was picked meanwhile
+    if (data.render_status === "ready") await load(); // its row's Gold button can now be used
+  }
   if (player) player.destroy();
   $("pair-title").textContent = pairId;
   player = mountPair($("pair-view"), data);
+}
+
+// An oracle run's pair has no clips (nobody was shown it): ask for them, then wait until they are made.
+async function rendered(pairId, data) {
+  const url = `/api/review/pairs/${encodeURIComponent(pairId)}`;
+  if (data.render_status === "imported" || data.render_status === "failed") {
+    const r = await api("POST", `${url}/render`, {});
+    if (r.status !== 202) { $("review-status").textContent = (r.data && r.data.error) || `No clips (${r.status}).`; return data; }
+  }
+  if (player) { player.destroy(); player = null; }
+  $("pair-title").textContent = pairId;
+  $("pair-view").replaceChildren(Object.assign(document.createElement("p"), { className: "muted", textContent: "Rendering the clips…" }));
+  for (let i = 0; i < 90 && selected === pairId; i++) {
+    await new Promise((done) => setTimeout(done, 1000));
+    const r = await api("GET", url);
+    if (r.status === 200 && !["pending", "rendering"].includes(r.data.render_status)) return r.data;
+  }
+  return data;
 }
 
 for (const id of ["run", "sort", "order", "annotator", "gold"]) {
