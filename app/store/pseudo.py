@@ -50,7 +50,7 @@ def _drop(s: Session, run_id: str, *where) -> int:
     pair_ids = list(s.exec(select(PseudoSample.pair_id).where(PseudoSample.run_id == run_id, *where)).scalars())
     if pair_ids:
         s.exec(delete(PseudoSample).where(PseudoSample.run_id == run_id, *where))
-        s.exec(delete(Pair).where(Pair.id.in_(pair_ids), Pair.meta["teacher"].as_string() == PSEUDO))
+        s.exec(delete(Pair).where(Pair.id.in_(pair_ids), Pair.labels_wanted == 0))  # never a pair people label
     return len(pair_ids)
 
 
@@ -126,4 +126,3 @@ def pseudo_view(s: Session, run_id: str, fit: int | None = None) -> dict:
         "ties": sum(r["agrees"] is None for r in rows), "rendered": sum(r["render_status"] == "ready" for r in rows),
         "pairs": rows,
     }  # fmt: skip
-

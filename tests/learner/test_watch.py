@@ -66,6 +66,18 @@ def test_the_sink_says_how_many_and_methods_without_rounds_hand_over_none():
     assert pebble.samples == [] and len([r for r in pebble.records if r["event"] == "feedback"]) == 2
 
 
+def test_a_fit_in_the_background_hands_over_its_sample_when_it_is_applied():
+    sink = PseudoListSink()
+    learner = Learner(tiny(*STRAPPER, "steps=400", "fit_in_background=true"), sink=sink)
+    learner.run()
+    fits = [r for r in sink.records if r["event"] == "feedback"]
+    assert [s.fit for s in sink.samples] == [1, 2]
+    assert [s.env_step for s in sink.samples] == [r["env_step"] for r in fits]
+    assert all(s.kept == r["pseudo_labels"] for s, r in zip(sink.samples, fits))
+    _, _, p, _ = pair_beliefs(learner.reward_model, sink.samples[-1].pairs)  # the fitted copy, once applied
+    np.testing.assert_allclose(sink.samples[-1].p_student, p, atol=1e-6)
+
+
 @pytest.mark.parametrize("method", ["strapper", "ns"])
 def test_a_watching_sink_changes_nothing_in_the_run(method):
     runs = []
