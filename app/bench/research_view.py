@@ -6,7 +6,9 @@ review of labels pages through 10,000 answers with the sort in SQL.
 then runs feedback sessions by hand: each session's answers come in, the next session is asked (its pairs are
 pending, as under people with ``ask_early``), and ``Learner.train_reward`` fits. The learner's own timings
 split each fit's time into the beliefs (forward passes over labeled + pending pairs, ``timings["beliefs"]``),
-their SQL write (``timings["beliefs_write"]``) and the rest (the fit, relabeling, held-out accuracy).
+their SQL write (``timings["beliefs_write"]``), for self-training methods the pseudo-label sample (20 kept pairs
+drawn, cut and run forward, ``timings["pseudo_sample"]``) and its SQL write (payloads compressed, pairs and rows
+inserted, ``timings["pseudo_sample_write"]``), and the rest (the fit, relabeling, held-out accuracy).
 
 ``preflab bench review``: ``make_review_db`` writes a run with N answered pairs (payloads as big as
 walker's, 5 annotators, 1 % gold, beliefs of two fits as the learner keeps them) and every sort is timed on
@@ -71,16 +73,20 @@ def bench_strips(env: str, method: str, budget: int, sessions: int, preset_name:
             t0 = time.perf_counter()
             learner.train_reward()
             total = time.perf_counter() - t0
-            strips = learner.timings["beliefs"] - before.get("beliefs", 0.0)
-            write = learner.timings["beliefs_write"] - before.get("beliefs_write", 0.0)
-            fit = total - strips - write
+            spent = {k: learner.timings.get(k, 0.0) - before.get(k, 0.0)
+                     for k in ("beliefs", "beliefs_write", "pseudo_sample", "pseudo_sample_write")}  # fmt: skip
+            strips, write = spent["beliefs"], spent["beliefs_write"]
+            pseudo, pseudo_write = spent["pseudo_sample"], spent["pseudo_sample_write"]
+            fit = total - strips - write - pseudo - pseudo_write
             rows.append({"labels": len(learner.labels), "pending": learner.outstanding, "fit_s": fit,
                          "strips_s": strips, "write_s": write, "strips_ratio": strips / fit,
-                         "with_write_ratio": (strips + write) / fit})  # fmt: skip
+                         "with_write_ratio": (strips + write) / fit, "pseudo_s": pseudo, "pseudo_write_s": pseudo_write,
+                         "pseudo_ratio": (pseudo + pseudo_write) / fit})  # fmt: skip
         engine.dispose()
     return {"env": env, "method": method, "preset": preset_name, "sessions": rows,
             "max_strips_ratio": max(r["strips_ratio"] for r in rows),
-            "max_with_write_ratio": max(r["with_write_ratio"] for r in rows)}  # fmt: skip
+            "max_with_write_ratio": max(r["with_write_ratio"] for r in rows),
+            "max_pseudo_ratio": max(r["pseudo_ratio"] for r in rows)}  # fmt: skip
 
 
 def make_review_db(url: str, n_labels: int, seed: int = 0, annotators: int = 5, steps: int = 50) -> list[str]:
@@ -174,9 +180,13 @@ def strips_command(env, methods, budgets, sessions, preset_name, overrides, out)
             for row in r["sessions"]:
                 click.echo(f"{method} budget {budget}: {row['labels']} labels + {row['pending']} pending: fit "
                            f"{row['fit_s']:.2f} s, strips {row['strips_s'] * 1000:.1f} ms ({row['strips_ratio']:.2%}), "
-                           f"+ SQL write {row['write_s'] * 1000:.1f} ms ({row['with_write_ratio']:.2%})")  # fmt: skip
+                           f"+ SQL write {row['write_s'] * 1000:.1f} ms ({row['with_write_ratio']:.2%}); pseudo-label "
+                           f"sample {row['pseudo_s'] * 1000:.1f} ms + SQL write {row['pseudo_write_s'] * 1000:.1f} ms "
+                           f"({row['pseudo_ratio']:.2%})")  # fmt: skip
     worst = max(r["max_with_write_ratio"] for r in results)
-    click.echo(f"worst session: strips + write = {worst:.2%} of the fit (budget {STRIP_BUDGET:.0%})")
+    pseudo = max(r["max_pseudo_ratio"] for r in results)
+    click.echo(f"worst session: strips + write = {worst:.2%} of the fit (budget {STRIP_BUDGET:.0%}); "
+               f"pseudo-label sample + write = {pseudo:.2%}")  # fmt: skip
     if out:
         Path(out).mkdir(parents=True, exist_ok=True)
         Path(out, "strips.json").write_text(json.dumps(results, indent=2))
