@@ -1,5 +1,6 @@
 """``preflab serve``'s default method (strapper) under a human teacher reports its pseudo-labels: how many
-distinct unlabeled pairs it kept per feedback session and how many of them were right."""
+distinct unlabeled pairs it kept per feedback session and how many of them were right, and a sample of them
+that serve's render worker renders for the research view while the annotator is never handed one."""
 
 from __future__ import annotations
 
@@ -46,5 +47,16 @@ def test_strapper_under_a_person_reports_pseudo_labels_per_session(tmp_path):
             assert 0.0 <= rnd["accuracy"] <= 1.0  # against the simulator's reward, for the researcher only
         page = researcher.call("GET", "/research")
         assert page.status_code == 200 and 'id="pseudo-rounds"' in page.text
+        if rnd["n_passed"]:  # the watched sample: up to 20 of the kept pairs, rendered, never offered to ann
+
+            def rendered_sample():
+                view = researcher.call("GET", f"/api/review/{run['run_id']}/pseudo").json()
+                return view if view["fit"] and view["rendered"] == len(view["pairs"]) else None
+
+            view = wait_for(rendered_sample, 180, every=1.0, what="the rendered pseudo-label sample")
+            assert len(view["pairs"]) == min(20, view["kept"]) and all(r["left_url"] for r in view["pairs"])
+            sample = {r["pair_id"] for r in view["pairs"]}
+            served = ann.call("GET", "/api/pairs/next")
+            assert served.status_code == 204 or served.json()["pair_id"] not in sample
     finally:
         assert srv.stop() == 0
