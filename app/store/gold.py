@@ -29,7 +29,7 @@ from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
 from app.store.handout import Handout, handout
-from app.store.models import Annotator, GoldServe, Label, LetIn, Pair, Retest, Run
+from app.store.models import PSEUDO_TEACHER, Annotator, GoldServe, Label, LetIn, Pair, Retest, Run
 from app.store.payload import decode_payload
 from learner.names import METAWORLD_ENVS
 
@@ -99,6 +99,8 @@ def make_gold(session: Session, pair: Pair, answer: str, now: datetime, by: str)
         raise ValueError(f"a gold answer is one of {', '.join(GOLD_ANSWERS)}")
     if pair.gold_answer is not None:
         raise ValueError("that pair is a gold pair already")
+    if (pair.meta or {}).get("teacher") == PSEUDO_TEACHER:
+        raise ValueError("a pseudo-label's pair is for researchers only: it is never shown to annotators")
     if pair.render_status != "ready" or not pair.left_clip or not pair.right_clip:
         raise ValueError("only a pair whose clips are ready can be gold")
     gold_id = gold_id_of(pair)
@@ -141,8 +143,7 @@ def ensure_gold(session: Session, run: Run, want: int, now: datetime, unseen_by:
         return have
     if not scan_due(run, now):
         return have  # looked a moment ago: the claims of a busy queue must not rescan it each time
-    # An UPDATE, not an ORM change: the hand-out passes a snapshot of the run (``assign.RunView``).
-    session.exec(update(Run).where(Run.id == run.id).values(gold_scan_at=now))
+    session.exec(update(Run).where(Run.id == run.id).values(gold_scan_at=now))  # run may be a RunView snapshot
     copied = select(Pair.gold_of).where(Pair.gold_of.is_not(None))
     where = [Pair.run_id == run.id, Pair.render_status == "ready", Pair.gold_answer.is_(None),
              Pair.labels_wanted > 0, Pair.id.not_in(copied)]  # fmt: skip
