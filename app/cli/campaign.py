@@ -9,7 +9,8 @@ from pathlib import Path
 import click
 
 from app.cli.data import DB_HELP, open_db
-from app.store.campaigns import MAX_K, CampaignConfig, CampaignError, check_file, import_campaign
+from app.store.campaign_import import import_campaign
+from app.store.campaigns import MAX_K, CampaignConfig, CampaignError, check_file
 from app.store.runs import GOLD_SETTINGS
 from learner.envs import ENV_NAMES
 

@@ -54,16 +54,18 @@ class WorkerConfig:
     """Written to ``render_worker`` so a lease says who holds it."""
 
 
-def _running_runs():
+def _running_runs(now: datetime):
     # Only running runs' pairs are served (app.store.assign): a stopped run's pairs neither fill the
     # render-ahead budget nor go before a running run's, or a run started after another was stopped
-    # would wait for pairs nobody can be given.
-    return Pair.run_id.in_(select(Run.id).where(Run.status == "running"))
+    # would wait for pairs nobody can be given. A campaign being imported is rendered too (its first K
+    # pairs, as the budget allows), so annotators find pairs ready the moment it opens.
+    importing = Run.importing_until >= now
+    return Pair.run_id.in_(select(Run.id).where(or_(Run.status == "running", importing)))
 
 
 def _claimable(now: datetime, max_attempts: int):
     expired = and_(Pair.render_status == "rendering", Pair.render_lease_until < now)
-    return and_(or_(Pair.render_status == "pending", expired), Pair.render_attempts < max_attempts, _running_runs())
+    return and_(or_(Pair.render_status == "pending", expired), Pair.render_attempts < max_attempts, _running_runs(now))
 
 
 def claim_pair(
@@ -118,7 +120,7 @@ def ready_backlog(session: Session, now: datetime) -> int:
     return session.exec(
         select(func.count())
         .select_from(Pair)
-        .where(Pair.render_status == "ready", Pair.labels_count < Pair.labels_wanted, free, _running_runs())
+        .where(Pair.render_status == "ready", Pair.labels_count < Pair.labels_wanted, free, _running_runs(now))
     ).scalar_one()
 
 

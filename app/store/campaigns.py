@@ -3,10 +3,9 @@
 A campaign is a ``Run`` with ``campaign = True``: the supervisor starts no learner for it, and everything
 else (render workers, the queue with redundancy k, side draws, gold, qualification, exclusion, history,
 instructions) treats it as any running run. Its import is streaming and all-or-nothing, in two passes over
-the file: ``check_file`` reads every line (``learner.pair_files``: shapes against the env, finite numbers,
-every state loaded into the simulator) keeping a digest per pair and any old labels, then ``import_campaign``
-reads it again and writes the run and its new pairs in one transaction. It is idempotent on ``pair_id``:
-a pair the campaign has already is skipped; one that belongs to another run is an error naming its line.
+the file: ``check_file`` here reads every line (``learner.pair_files``: shapes against the env, finite
+numbers, every state loaded into the simulator) keeping a digest per pair and any old labels, then
+``app.store.campaign_import.import_campaign`` reads it again and writes the run and its new pairs in chunks.
 """
 
 from __future__ import annotations
@@ -15,23 +14,16 @@ import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
-from sqlalchemy import Engine, select
-from sqlmodel import Session
 
-from app.store.engine import transact
-from app.store.models import Pair, Run
+from app.store.models import Pair
 from app.store.payload import encode_payload
-from app.store.queries import QueueError
-from app.store.runs import create_run, set_labeling
 from app.store.validate import ENV_SPACES, ID_RE, finite_json
 from learner.pair_files import EnvTable, PairFileError, PairRecord, read_pair_file
 
-#: Pairs written per flush (then let go of: the session must not hold a 100,000-pair file's payloads).
-BATCH = 200
 MAX_K = 20
 #: What an old label keeps of its line (the export's provenance keys); the label itself is ``label``.
 OLD_LABEL_KEYS = ("label", "source", "annotator", "created_at", "response_ms", "swapped", "excluded", "gold_answer")
@@ -142,7 +134,8 @@ def check_file(path: str | Path, env: str, envs: EnvTable | None = None, tick: C
     return out
 
 
-def _pair_row(rec: PairRecord, run_id: str, k: int, old: list[dict], created_at: datetime) -> Pair:
+def pair_row(rec: PairRecord, run_id: str, k: int, old: list[dict], created_at: datetime) -> Pair:
+    """The ``Pair`` row of a checked line: arrays and states in the payload, scenes, tags, meta (old labels)."""
     arrays = {}
     for name, side in (("left", rec.left), ("right", rec.right)):
         rewards = side.true_rewards if side.true_rewards is not None else np.zeros(0, np.float32)
@@ -157,80 +150,3 @@ def _pair_row(rec: PairRecord, run_id: str, k: int, old: list[dict], created_at:
                 payload=encode_payload(arrays), tags=list(rec.extra.get("tags") or []), meta=meta,
                 scene={"left": rec.left.scene, "right": rec.right.scene}, created_at=created_at,
                 render_status="pending", labels_wanted=k)  # fmt: skip
-
-
-def _campaign_run(s: Session, cfg: CampaignConfig, now: datetime) -> tuple[Run, bool]:
-    run = s.get(Run, cfg.run_id) if cfg.run_id else None
-    if run is not None:
-        if not run.campaign or run.env != cfg.env:
-            raise CampaignError(f"run {run.id} exists and is not a campaign of {cfg.env}")
-        return run, False
-    try:
-        run = create_run(s, cfg.env, "campaign", "human", 0, {"labels_wanted": cfg.k}, now, cfg.run_id,
-                         cfg.instruction)  # fmt: skip
-        run.campaign = True
-        set_labeling(s, run.id, now, **cfg.gold())
-    except QueueError as exc:
-        raise CampaignError(exc.message) from None
-    run.status = "running" if cfg.start else "created"
-    s.add(run)
-    s.flush()
-    return run, True
-
-
-def _write(s: Session, checked: Checked, cfg: CampaignConfig, now: datetime, tick: Callable[[], None] | None
-           ) -> CampaignResult:  # fmt: skip
-    run, created = _campaign_run(s, cfg, now)
-    run_id, path = run.id, checked.path
-    added = present = lines = 0
-    batch: list[PairRecord] = []
-    done: set[str] = set()
-
-    def flush() -> None:
-        nonlocal added, present
-        ids = [r.pair_id for r in batch]
-        have = {pid: owner for pid, owner in s.exec(select(Pair.id, Pair.run_id).where(Pair.id.in_(ids))).all()}
-        rows = []
-        for rec in batch:
-            if rec.pair_id in have:
-                if have[rec.pair_id] != run_id:
-                    raise CampaignError(f"{path}: line {rec.line}: pair_id {rec.pair_id} belongs to run "
-                                        f"{have[rec.pair_id]}")  # fmt: skip
-                present += 1
-                continue
-            # Served in file order: the queue and the render workers take the oldest first.
-            at = now + timedelta(microseconds=checked.first[rec.pair_id][0])
-            rows.append(_pair_row(rec, run_id, cfg.k, checked.old_labels.get(rec.pair_id, []), at))
-        s.add_all(rows)
-        s.flush()
-        for row in rows:
-            s.expunge(row)
-        added += len(rows)
-        batch.clear()
-
-    try:
-        for rec in read_pair_file(path, require_states=True, check_physics=False):
-            lines += 1
-            if rec.pair_id in done:
-                continue  # another label of a pair already taken (its labels went into meta)
-            if checked.first.get(rec.pair_id, (0, b""))[1] != digest(rec):
-                raise CampaignError(f"{path}: line {rec.line}: the file changed while it was imported")
-            done.add(rec.pair_id)
-            batch.append(rec)
-            if len(batch) >= BATCH:
-                flush()
-            if tick is not None:
-                tick()
-        flush()
-    except (PairFileError, OSError) as exc:
-        raise CampaignError(f"the file changed while it was imported: {exc}") from None
-    if lines != checked.lines:
-        raise CampaignError(f"{path}: the file changed while it was imported ({lines} lines, not {checked.lines})")
-    return CampaignResult(run_id, created, added, present, lines)
-
-
-def import_campaign(engine: Engine, checked: Checked, cfg: CampaignConfig, now: datetime,
-                    tick: Callable[[], None] | None = None) -> CampaignResult:  # fmt: skip
-    """Pass 2: the run (made, or the existing campaign ``cfg.run_id``) and every new pair of the checked file,
-    in one transaction; ``CampaignError`` and nothing written if a pair belongs to another run."""
-    return transact(engine, _write, checked, cfg, now, tick)

@@ -62,6 +62,10 @@ class Run(SQLModel, table=True):
     next_ask_step: int | None = None  # the learner's next query session (its heartbeat), for "next pairs in N s"
     steps_per_s: float | None = None  # the learner's recent pace, measured by its heartbeat
     campaign: bool = False  # a labeling campaign: pairs from a file, no learner (app.store.campaigns)
+    # A campaign import in progress (app.store.campaign_import): until this time (renewed per chunk) the run
+    # is hidden from annotators but rendered; None once it ends. Past it, the importer died: removed.
+    importing_until: datetime | None = None
+    import_into: str | None = None  # a staging run: the existing campaign its pairs join when the import ends
     created_at: datetime = Field(default_factory=utcnow)
     updated_at: datetime = Field(default_factory=utcnow)
 

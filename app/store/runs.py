@@ -44,6 +44,8 @@ def run_public(run: Run) -> dict:
         "watch_first": run.watch_first is not False,
         "labels_withdrawn": run.labels_withdrawn or 0,
         **{key: getattr(run, key) for key in GOLD_SETTINGS},
+        "campaign": bool(run.campaign),
+        "importing": run.importing_until is not None,  # its pairs are still being imported: it cannot start
         "updated_at": iso_z(run.updated_at),
     }
 
@@ -77,8 +79,8 @@ def run_config(run: Run):
 
 
 def list_runs(s: Session) -> list[Run]:
-    """All runs, newest first."""
-    return list(s.exec(select(Run).order_by(Run.created_at.desc(), Run.id)).scalars())
+    """All runs, newest first; not the staging runs of imports into existing campaigns (app.store.campaign_import)."""
+    return list(s.exec(select(Run).where(Run.import_into.is_(None)).order_by(Run.created_at.desc(), Run.id)).scalars())
 
 
 def create_run(
@@ -175,6 +177,8 @@ def change_status(s: Session, run_id: str, action: str, now: datetime, max_runni
     which have none, are not counted)."""
     ((target, allowed),) = TRANSITIONS[action].items()
     where = [Run.id == run_id, Run.status.in_(allowed)]
+    if target == "running":  # a campaign still being imported opens when its import ends, all of it at once
+        where.append(Run.importing_until.is_(None))
     if target == "running" and max_running is not None:  # counted in the same statement as the change
         # A campaign has no learner process: it neither counts toward the cap nor waits for it.
         learning = select(func.count()).select_from(Run).where(Run.status == "running", Run.campaign.is_not(True))
@@ -184,6 +188,8 @@ def change_status(s: Session, run_id: str, action: str, now: datetime, max_runni
     if run is None:
         raise QueueError(404, "unknown run")
     if changed != 1:
+        if run.importing_until is not None and target == "running":
+            raise QueueError(409, "its pairs are still being imported: it opens when the import ends")
         if run.status in allowed:
             raise QueueError(409, f"{max_running} runs are running already, the most this deployment allows "
                              "(PREFLAB_MAX_RUNNING_RUNS): stop one first")  # fmt: skip

@@ -201,7 +201,8 @@ def test_a_campaign_is_rendered_but_never_gets_a_learner(app, engine, tmp_path):
     """Issue 27: a running campaign's pairs are rendered by the supervisor's render worker, and no learner
     process runs for it, while the learner run beside it gets one."""
     from app.config import utcnow
-    from app.store.campaigns import CampaignConfig, check_file, import_campaign
+    from app.store.campaign_import import import_campaign
+    from app.store.campaigns import CampaignConfig, check_file
     from app.store.models import Pair
     from learner.pair_files import write_pair_file
     from learner.pair_make import MakeConfig, make_pairs

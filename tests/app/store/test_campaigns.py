@@ -8,7 +8,8 @@ from sqlalchemy import func, select
 from sqlmodel import Session
 
 from app.render.worker import WorkerConfig, run_worker
-from app.store.campaigns import CampaignConfig, CampaignError, check_file, import_campaign
+from app.store.campaign_import import import_campaign
+from app.store.campaigns import CampaignConfig, CampaignError, check_file
 from app.store.models import Label, Pair, Run
 from app.store.users import set_excluded
 from learner.pair_files import write_pair_file
