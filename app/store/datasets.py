@@ -1,8 +1,10 @@
 """JSONL export and import of labeled pairs (``preflab.pair/1``, see DESIGN.md → Contracts).
 
 Export is deterministic (rows ordered by pair id, source, annotator, label id; keys sorted) and a file
-export is written to a temporary file then renamed. Import checks every line first and writes nothing
-if any is bad; it is keyed on ``pair_id`` (and the annotator), so importing a file twice adds nothing.
+export is written to a temporary file then renamed. Every line carries the pair's per-step ``states`` and
+``scene`` when it has them (what rendering needs: docs/pair-files.md) and the pair's ``aggregate``
+(``app.store.aggregate``). Import checks every line first and writes nothing if any is bad; it is keyed on
+``pair_id`` (and the annotator), so importing a file twice adds nothing; it keeps states and scenes.
 Import streams: a first pass checks every line and keeps only a digest per pair, a second pass reads the
 lines again and writes them in one transaction, so memory stays a small multiple of one line, not of the
 file (RELIABILITY 37). Pseudo-labels live in their own table and are never exported.
@@ -14,6 +16,7 @@ import hashlib
 import json
 import os
 import tempfile
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from datetime import datetime
@@ -24,10 +27,11 @@ from sqlalchemy import Engine, select
 from sqlmodel import Session
 
 from app.config import iso_z
+from app.store.aggregate import aggregate, pair_votes
 from app.store.engine import transact
 from app.store.models import Annotator, Label, Pair, Run
 from app.store.payload import decode_payload, encode_payload
-from app.store.validate import SCHEMA, LineError, Record, parse_line
+from app.store.validate import SCHEMA, STATE_DIMS, LineError, Record, parse_line
 
 MAX_REPORTED_ERRORS = 50
 
@@ -58,11 +62,18 @@ def _iso(ts: datetime) -> str:
     return iso_z(ts)
 
 
-def _segment(arrays: dict[str, np.ndarray], side: str) -> dict:
+def _segment(arrays: dict[str, np.ndarray], side: str, env: str, scene: dict | None) -> dict:
     seg = {"observations": arrays[f"{side}_obs"].tolist(), "actions": arrays[f"{side}_actions"].tolist()}
     rewards = arrays.get(f"{side}_true_rewards")
     if rewards is not None and rewards.size:
         seg["true_rewards"] = rewards.tolist()
+    states = arrays.get(f"{side}_states")
+    # What rendering needs (docs/pair-files.md), float64 written exactly; states of another width (none, or
+    # a layout no renderer reads) are left out rather than written into a file that import would refuse.
+    if states is not None and states.ndim == 2 and states.shape[1] == STATE_DIMS.get(env):
+        seg["states"] = states.astype(np.float64).tolist()
+        if scene:
+            seg["scene"] = scene
     return seg
 
 
@@ -79,11 +90,12 @@ def export_records(s: Session, run_id: str | None = None, source: str | None = N
         stmt = stmt.where(Pair.run_id == run_id)
     if source:
         stmt = stmt.where(Label.source == source)
+    votes = pair_votes(s, run_id, source)  # every label of a pair carries the pair's aggregate
     cache: tuple[str, dict] | None = None
     for pair, label, name in s.exec(stmt.execution_options(yield_per=200)):
         if cache is None or cache[0] != pair.id:  # a pair's labels often come in a row (k > 1, oracle audits)
-            arrays = decode_payload(pair.payload)
-            cache = (pair.id, {"left": _segment(arrays, "left"), "right": _segment(arrays, "right")})
+            arrays, scene = decode_payload(pair.payload), pair.scene or {}
+            cache = (pair.id, {side: _segment(arrays, side, pair.env, scene.get(side)) for side in ("left", "right")})
         rec = {
             "schema": SCHEMA,
             "pair_id": pair.id,
@@ -105,6 +117,7 @@ def export_records(s: Session, run_id: str | None = None, source: str | None = N
         if pair.gold_answer is not None:
             rec["gold_answer"] = pair.gold_answer
         rec["tags"] = list(pair.tags or [])  # on every line, [] included: readers need not guess
+        rec["aggregate"] = aggregate(votes.get((pair.id, label.source), Counter()))
         if pair.meta:
             rec["meta"] = dict(pair.meta)
         yield rec
@@ -165,6 +178,7 @@ def _digest(rec: Record) -> bytes:
     for key in sorted(rec.arrays):
         h.update(key.encode())
         h.update(np.ascontiguousarray(rec.arrays[key]).tobytes())
+    h.update(json.dumps(rec.scene, sort_keys=True).encode())
     return h.digest()
 
 
@@ -242,8 +256,7 @@ def store_records(s: Session, records: Iterable[Record]) -> ImportResult:
         pair = s.get(Pair, rec.pair_id)
         if pair is None:
             h = rec.segment_length
-            arrays = dict(rec.arrays)
-            arrays.update(left_states=np.zeros((h, 0)), right_states=np.zeros((h, 0)))
+            arrays = {"left_states": np.zeros((h, 0)), "right_states": np.zeros((h, 0)), **rec.arrays}
             pair = Pair(
                 id=rec.pair_id,
                 run_id=rec.run_id,
@@ -252,6 +265,7 @@ def store_records(s: Session, records: Iterable[Record]) -> ImportResult:
                 payload=encode_payload(arrays),
                 tags=rec.tags,
                 meta=rec.meta,
+                scene=rec.scene,
                 render_status="imported",
                 labels_wanted=0,
                 labels_count=0,

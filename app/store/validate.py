@@ -62,7 +62,7 @@ class Record:
     run_id: str
     env: str
     segment_length: int
-    arrays: dict[str, np.ndarray]  # {left,right}_{obs,actions,true_rewards}; rewards may be (0,)
+    arrays: dict[str, np.ndarray]  # {left,right}_{obs,actions,true_rewards[,states]}; rewards may be (0,)
     label: str
     source: str
     annotator: str
@@ -72,13 +72,14 @@ class Record:
     excluded: bool = False
     tags: list[str] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
+    scene: dict[str, Any] | None = None  # {"left": scene, "right": scene} when a side has one (Meta-World)
 
 
 def _reject_constant(name: str) -> float:
     raise LineError(f"{name} is not a finite number")
 
 
-def _matrix(side: dict, key: str, rows: int, cols: int, where: str) -> np.ndarray:
+def _matrix(side: dict, key: str, rows: int, cols: int, where: str, dtype=np.float32) -> np.ndarray:
     value = side.get(key)
     if not isinstance(value, list):
         raise LineError(f"{where}.{key} must be a list")
@@ -91,9 +92,9 @@ def _matrix(side: dict, key: str, rows: int, cols: int, where: str) -> np.ndarra
         raise LineError(f"{where}.{key} has shape {list(arr.shape)}, expected {list(want)}")
     if not np.isfinite(arr).all():
         raise LineError(f"{where}.{key} holds a non-finite number")
-    if (np.abs(arr) > np.finfo(np.float32).max).any():  # stored as float32: 1e39 would become inf
+    if dtype == np.float32 and (np.abs(arr) > np.finfo(np.float32).max).any():  # 1e39 would become inf
         raise LineError(f"{where}.{key} holds a number beyond float32's range (±3.4e38)")
-    return arr.astype(np.float32)
+    return arr.astype(dtype)
 
 
 def _timestamp(value: Any) -> datetime:
@@ -133,6 +134,7 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
     if not isinstance(h, int) or isinstance(h, bool) or not 1 <= h <= 10_000:
         raise LineError("segment_length must be a positive integer")
     arrays: dict[str, np.ndarray] = {}
+    scenes: dict[str, Any] = {}
     for side in ("left", "right"):
         seg = obj.get(side)
         if not isinstance(seg, dict):
@@ -143,10 +145,15 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
             arrays[f"{side}_true_rewards"] = _matrix(seg, "true_rewards", h, -1, side)
         else:
             arrays[f"{side}_true_rewards"] = np.zeros((0,), np.float32)
-        if "states" in seg and env in STATE_DIMS:  # checked, not yet stored (the campaign import will)
-            _matrix(seg, "states", h, STATE_DIMS[env], side)
-        if not isinstance(seg.get("scene", {}), dict):
-            raise LineError(f"{side}.scene must be an object")
+        if "states" in seg and env in STATE_DIMS:  # stored exactly, so an imported pair can be rendered
+            arrays[f"{side}_states"] = _matrix(seg, "states", h, STATE_DIMS[env], side, np.float64)
+        scene = seg.get("scene", {})
+        if not isinstance(scene, dict) or not finite_json(scene, 4):
+            raise LineError(f"{side}.scene must be an object of finite numbers")
+        if scene:
+            scenes[side] = scene
+    if ("left_states" in arrays) != ("right_states" in arrays):
+        raise LineError("states must come on both sides or on neither")
     if obj.get("label") not in CHOICES:
         raise LineError(f"label must be one of {', '.join(CHOICES)}")
     if obj.get("source") not in LABEL_SOURCES:
@@ -187,6 +194,7 @@ def parse_line(text: str, line_no: int, spaces: dict[str, tuple[int, int]] | Non
         excluded=excluded,
         tags=tags,
         meta=meta,
+        scene={side: scenes.get(side, {}) for side in ("left", "right")} if scenes else None,
     )
 
 
