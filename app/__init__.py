@@ -43,7 +43,7 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
     )
 
     from app.store import db
-    from app.web import annotate, auth, media, research, review
+    from app.web import annotate, auth, campaigns, media, research, review
 
     db.init_app(app, settings.database_url, settings.sqlite_busy_ms)
     engine = app.extensions["preflab.engine"]
@@ -61,12 +61,12 @@ def create_app(settings: Settings | dict | None = None) -> Flask:
 
     @app.before_request
     def _body_caps():
-        if request.endpoint == "research.import_":
+        if request.endpoint in ("research.import_", "campaigns.upload"):
             request.max_content_length = app.config["PREFLAB"].max_import_bytes
 
     app.before_request(auth.guard)
     app.context_processor(lambda: {"csrf_token": auth.csrf_token, "current_user": auth.current_user})
-    for bp in (auth.bp, annotate.bp, research.bp, review.bp, media.bp):
+    for bp in (auth.bp, annotate.bp, research.bp, review.bp, media.bp, campaigns.bp):
         app.register_blueprint(bp)
 
     if settings.trusted_proxies:

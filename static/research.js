@@ -1,11 +1,13 @@
 // Researcher dashboard: runs table and controls, live curves from Metric rows, pseudo-labels, agreement.
 import { button } from "./ui.js";
 import { lineChart } from "./charts.js";
+import { showCampaign, wireUpload } from "./campaign.js";
 const $ = (id) => document.getElementById(id);
 const csrf = document.querySelector('meta[name="csrf-token"]').content;
 const POLL_MS = 5000;
 
 let selected = null; // run id whose curves are plotted
+let selectedIsCampaign = false; // its panel is the campaign's (no learner, so no curves to speak of)
 let points = []; // metric rows of the selected run
 let lastMetric = 0;
 
@@ -28,6 +30,10 @@ async function loadRuns() {
   const body = $("runs").tBodies[0];
   body.replaceChildren(...data.map(runRow));
   const mine = data.find((r) => r.run_id === selected);
+  if (mine && mine.campaign !== selectedIsCampaign) {
+    selectedIsCampaign = mine.campaign;
+    showCampaign(api, selected, selectedIsCampaign);
+  }
   if (mine && instructionShown === null) {
     $("instruction").value = instructionShown = mine.instruction;
     $("watch-first").checked = mine.watch_first;
@@ -84,6 +90,8 @@ async function act(method, url, body) {
 
 function selectRun(id) {
   selected = id;
+  selectedIsCampaign = false; // until the runs table says (loadRuns below)
+  $("campaign-panel").hidden = true;
   points = [];
   lastMetric = 0;
   $("plot-run").textContent = `(run ${id})`;
@@ -149,6 +157,7 @@ async function refresh() {
       : "Teacher confidence (no round yet)";
     showPseudoRounds(pseudo.status === 200 ? pseudo.data : []);
   }
+  if (selected) showCampaign(api, selected, selectedIsCampaign);
   const agr = await api("GET", "/api/agreement" + (selected ? `?run=${encodeURIComponent(selected)}` : ""));
   if (agr.status === 200) showAgreement(agr.data);
 }
@@ -268,6 +277,8 @@ $("new-user").addEventListener("submit", async (e) => {
   const { status, data } = await api("POST", "/api/users", { name: f.get("name"), role: f.get("role") });
   $("data-status").textContent = status === 201 ? `Account ${data.name} (${data.role}) — password: ${data.password}` : data.error;
 });
+
+wireUpload(api, (runId) => selectRun(runId));
 
 loadRuns();
 refresh();
