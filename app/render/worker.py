@@ -20,6 +20,7 @@ from pathlib import Path
 
 import click
 from sqlalchemy import and_, case, func, or_, select, update
+from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
 from app.config import utcnow
@@ -54,27 +55,40 @@ class WorkerConfig:
     """Written to ``render_worker`` so a lease says who holds it."""
 
 
-def _running_runs(now: datetime):
+def _running_runs():
     # Only running runs' pairs are served (app.store.assign): a stopped run's pairs neither fill the
     # render-ahead budget nor go before a running run's, or a run started after another was stopped
-    # would wait for pairs nobody can be given. A campaign being imported is rendered too (its first K
-    # pairs, as the budget allows), so annotators find pairs ready the moment it opens.
-    importing = Run.importing_until >= now
+    # would wait for pairs nobody can be given.
+    return Pair.run_id.in_(select(Run.id).where(Run.status == "running"))
+
+
+_READY = aliased(Pair, name="ready")
+
+
+def _rendered_runs(now: datetime, ahead: int):
+    # Running runs, and campaigns being imported until ``ahead`` of their pairs are ready: those are ready
+    # the moment the campaign opens, and a 100,000-pair import neither fills the budget (ready_backlog
+    # counts running runs only) nor gets rendered whole ahead of a live run's pairs.
+    ready = (select(func.count()).select_from(_READY)
+             .where(_READY.run_id == Run.id, _READY.render_status == "ready").scalar_subquery())  # fmt: skip
+    importing = and_(Run.importing_until >= now, ready < ahead)
     return Pair.run_id.in_(select(Run.id).where(or_(Run.status == "running", importing)))
 
 
-def _claimable(now: datetime, max_attempts: int):
+def _claimable(now: datetime, max_attempts: int, ahead: int):
     expired = and_(Pair.render_status == "rendering", Pair.render_lease_until < now)
-    return and_(or_(Pair.render_status == "pending", expired), Pair.render_attempts < max_attempts, _running_runs(now))
+    return and_(or_(Pair.render_status == "pending", expired), Pair.render_attempts < max_attempts,
+                _rendered_runs(now, ahead))  # fmt: skip
 
 
 def claim_pair(
-    session: Session, worker: str, now: datetime, lease_s: float, max_attempts: int = 3
+    session: Session, worker: str, now: datetime, lease_s: float, max_attempts: int = 3, ahead: int = 4
 ) -> str | None:
-    """Lease the oldest pending (or expired) pair to ``worker``; one conditional UPDATE decides who wins."""
+    """Lease the oldest pending (or expired) pair to ``worker``; one conditional UPDATE decides who wins.
+    A campaign being imported offers pairs while fewer than ``ahead`` of its pairs are ready."""
     wanted = (
         select(Pair.id)
-        .where(_claimable(now, max_attempts))
+        .where(_claimable(now, max_attempts, ahead))
         .order_by(Pair.created_at, Pair.id)
         .limit(CANDIDATES)
     )
@@ -84,7 +98,7 @@ def claim_pair(
     for pair_id in session.exec(wanted).scalars().all():
         won = session.exec(
             update(Pair)
-            .where(Pair.id == pair_id, _claimable(now, max_attempts))
+            .where(Pair.id == pair_id, _claimable(now, max_attempts, ahead))
             .values(
                 render_status="rendering",
                 render_lease_until=until,
@@ -120,7 +134,7 @@ def ready_backlog(session: Session, now: datetime) -> int:
     return session.exec(
         select(func.count())
         .select_from(Pair)
-        .where(Pair.render_status == "ready", Pair.labels_count < Pair.labels_wanted, free, _running_runs(now))
+        .where(Pair.render_status == "ready", Pair.labels_count < Pair.labels_wanted, free, _running_runs())
     ).scalar_one()
 
 
@@ -224,7 +238,7 @@ def next_claim(session: Session, cfg: WorkerConfig, now: datetime) -> str | None
     fail_exhausted(session, now, cfg.max_attempts)
     if ready_backlog(session, now) >= cfg.render_ahead:
         return None
-    return claim_pair(session, cfg.worker_id, now, cfg.lease_s, cfg.max_attempts)
+    return claim_pair(session, cfg.worker_id, now, cfg.lease_s, cfg.max_attempts, cfg.render_ahead)
 
 
 @click.command("render-worker")

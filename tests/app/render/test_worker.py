@@ -17,7 +17,7 @@ import pytest
 from sqlmodel import Session
 
 from app.config import utcnow
-from app.render.worker import WorkerConfig, claim_pair, fail_exhausted, next_claim, run_worker
+from app.render.worker import WorkerConfig, claim_pair, fail_exhausted, finish_pair, next_claim, run_worker
 from app.store.engine import make_engine, transact
 from app.store.migrations import migrate
 from app.store.models import Annotator, Pair, Run
@@ -166,6 +166,31 @@ def test_a_stopped_runs_pairs_neither_fill_the_budget_nor_go_first(db):
     assert transact(engine, next_claim, cfg, NOW) == "new-1"  # not run1's older pending pair
     assert transact(engine, next_claim, cfg, NOW) == "new-2"
     assert transact(engine, next_claim, cfg, NOW) is None  # nothing of the stopped run is rendered
+
+
+def test_a_campaign_being_imported_gets_its_first_k_pairs_rendered_and_no_live_run_waits_for_it(db):
+    """Issue 27: a hidden, importing campaign's first K pairs are rendered (ready when it opens); they do not
+    fill the budget of the running runs, and the rest of the import is not rendered ahead of a live pair."""
+    _, engine = db
+    with Session(engine) as s:
+        s.add(Run(id="camp", env="walker_walk", method="campaign", campaign=True,
+                  importing_until=NOW + timedelta(minutes=10)))  # fmt: skip
+        s.flush()
+        for i in range(4):
+            s.add(Pair(id=f"c{i}", run_id="camp", env="walker_walk", segment_length=50, payload=b"",
+                       created_at=NOW + timedelta(seconds=i)))  # fmt: skip
+        s.add(Pair(id="live", run_id="run1", env="walker_walk", segment_length=50, payload=b"",
+                   created_at=NOW + timedelta(seconds=9)))  # fmt: skip
+        s.commit()
+    cfg = WorkerConfig(render_ahead=2, worker_id="w")
+    for want in ("c0", "c1"):
+        assert transact(engine, next_claim, cfg, NOW) == want
+        assert transact(engine, finish_pair, want, "w", {"left_clip": "a.mp4", "right_clip": "b.mp4"}, 30)
+    assert transact(engine, next_claim, cfg, NOW) == "live"  # the campaign has its K; run1 has none ready
+    with Session(engine) as s:
+        s.get(Run, "camp").importing_until = None  # the import ended: an ordinary (created) run now
+        s.commit()
+    assert transact(engine, next_claim, cfg, NOW) is None
 
 
 def test_bad_payload_fails_after_max_attempts(db, tmp_path):
