@@ -61,6 +61,11 @@ def test_two_annotators_label_a_campaign_and_the_panel_counts_it(tmp_path):
                                  "--gold", "0", "--gold-rate", "0", "--run", "camp", "--db", url_db,
                                  "--no-progress"])  # no gold pairs: each annotator meets exactly the 2 pairs
     assert r.exit_code == 0 and r.stdout.strip().splitlines()[-1] == "camp", r.output
+    more, bad = tmp_path / "more.jsonl.gz", tmp_path / "bad.jsonl"
+    r = CliRunner().invoke(cli, ["pairs", "make", "--env", "walker_walk", "--pairs", "2", "--seed", "1",
+                                 "--segment-length", "20", "--out", str(more), "--no-progress"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    bad.write_text('{"schema": "preflab.pair/1"}\n')
     assert run_worker(url_db, app.config["PREFLAB"].media_dir, max_pairs=PAIRS) == PAIRS  # the real renderer
     engine = db.make_engine(url_db)
     words = {n: db.transact(engine, create_user, n, role) for n, role in
@@ -86,6 +91,18 @@ def test_two_annotators_label_a_campaign_and_the_panel_counts_it(tmp_path):
             people = page.inner_text("#campaign-annotators")
             page.locator("#campaign-panel").scroll_into_view_if_needed()
             page.screenshot(path=SHOT)
+            # The dashboard's upload: a bad file is refused with its line, a good one becomes a campaign
+            page.set_input_files("#campaign-upload input[name=file]", str(bad))
+            page.fill("#campaign-upload input[name=k]", "1")
+            page.click("#campaign-upload button[type=submit]")
+            page.wait_for_function("() => document.getElementById('campaign-upload-status').textContent"
+                                   ".includes('line')")  # fmt: skip
+            refused = page.inner_text("#campaign-upload-status")
+            page.set_input_files("#campaign-upload input[name=file]", str(more))
+            page.click("#campaign-upload button[type=submit]")
+            page.wait_for_function("() => document.getElementById('campaign-upload-status').textContent"
+                                   ".startsWith('Campaign ')")  # fmt: skip
+            made = page.inner_text("#campaign-upload-status")
             browser.close()
     finally:
         srv.close()
@@ -95,3 +112,5 @@ def test_two_annotators_label_a_campaign_and_the_panel_counts_it(tmp_path):
     assert f"Pairs {PAIRS}" in flat and f"With k = 2 labels {PAIRS}" in flat and "Left 0" in flat, flat
     assert "ETA done" in flat, flat
     assert "ann" in people and "bob" in people, people
+    assert refused.startswith("bad.jsonl: line 1: ") and "\n" not in refused, refused
+    assert made.startswith("Campaign ") and "2 pairs added (0 there already) from 2 lines" in made, made
