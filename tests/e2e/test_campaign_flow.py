@@ -96,7 +96,7 @@ def test_two_annotators_label_a_campaign_and_the_panel_counts_it(tmp_path):
             page.fill("#campaign-upload input[name=k]", "1")
             page.click("#campaign-upload button[type=submit]")
             page.wait_for_function("() => document.getElementById('campaign-upload-status').textContent"
-                                   ".includes('line')")  # fmt: skip
+                                   ".includes(': line ')")  # not "Checking every line…"
             refused = page.inner_text("#campaign-upload-status")
             page.set_input_files("#campaign-upload input[name=file]", str(more))
             page.click("#campaign-upload button[type=submit]")
