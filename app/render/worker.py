@@ -25,6 +25,7 @@ from pathlib import Path
 
 import click
 from sqlalchemy import and_, case, func, or_, select, update
+from sqlalchemy.orm import aliased
 from sqlmodel import Session
 
 from app.config import utcnow
@@ -68,21 +69,36 @@ def _running_runs():
     return Pair.run_id.in_(select(Run.id).where(Run.status == "running"))
 
 
-def _claimable(now: datetime, max_attempts: int, research_only: bool = False):
+_READY = aliased(Pair, name="ready")
+
+
+def _rendered_runs(now: datetime, ahead: int):
+    # Running runs, and campaigns being imported until ``ahead`` of their pairs are ready: those are ready
+    # the moment the campaign opens, and a 100,000-pair import neither fills the budget (ready_backlog
+    # counts running runs only) nor gets rendered whole ahead of a live run's pairs.
+    ready = (select(func.count()).select_from(_READY)
+             .where(_READY.run_id == Run.id, _READY.render_status == "ready").scalar_subquery())  # fmt: skip
+    importing = and_(Run.importing_until >= now, ready < ahead)
+    return Pair.run_id.in_(select(Run.id).where(or_(Run.status == "running", importing)))
+
+
+def _claimable(now: datetime, max_attempts: int, ahead: int, research_only: bool = False):
     expired = and_(Pair.render_status == "rendering", Pair.render_lease_until < now)
     # A research pair's run may have ended: a researcher still watches it (a finished run's last sample).
-    whose = RESEARCH if research_only else or_(_running_runs(), RESEARCH)
+    whose = RESEARCH if research_only else or_(_rendered_runs(now, ahead), RESEARCH)
     return and_(or_(Pair.render_status == "pending", expired), Pair.render_attempts < max_attempts, whose)
 
 
 def claim_pair(
-    session: Session, worker: str, now: datetime, lease_s: float, max_attempts: int = 3, research_only: bool = False
-) -> str | None:
+    session: Session, worker: str, now: datetime, lease_s: float, max_attempts: int = 3, ahead: int = 4,
+    research_only: bool = False,
+) -> str | None:  # fmt: skip
     """Lease the oldest pending (or expired) pair people wait for to ``worker``, else the oldest research pair
-    (only those with ``research_only``); one conditional UPDATE decides who wins."""
+    (only those with ``research_only``); one conditional UPDATE decides who wins. A campaign being imported
+    offers pairs while fewer than ``ahead`` of its pairs are ready."""
     wanted = (
         select(Pair.id)
-        .where(_claimable(now, max_attempts, research_only))
+        .where(_claimable(now, max_attempts, ahead, research_only))
         .order_by(case((RESEARCH, 1), else_=0), Pair.created_at, Pair.id)
         .limit(CANDIDATES)
     )
@@ -92,7 +108,7 @@ def claim_pair(
     for pair_id in session.exec(wanted).scalars().all():
         won = session.exec(
             update(Pair)
-            .where(Pair.id == pair_id, _claimable(now, max_attempts, research_only))
+            .where(Pair.id == pair_id, _claimable(now, max_attempts, ahead, research_only))
             .values(
                 render_status="rendering",
                 render_lease_until=until,
@@ -232,7 +248,7 @@ def next_claim(session: Session, cfg: WorkerConfig, now: datetime) -> str | None
     annotators."""
     fail_exhausted(session, now, cfg.max_attempts)
     full = ready_backlog(session, now) >= cfg.render_ahead
-    return claim_pair(session, cfg.worker_id, now, cfg.lease_s, cfg.max_attempts, research_only=full)
+    return claim_pair(session, cfg.worker_id, now, cfg.lease_s, cfg.max_attempts, cfg.render_ahead, research_only=full)
 
 
 @click.command("render-worker")
