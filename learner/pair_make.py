@@ -36,7 +36,8 @@ class MakeConfig:
     env: str
     """Env name (learner.envs.ENV_NAMES)."""
     source: str = "random"
-    """``random``, ``scripted`` or ``checkpoint:PATH`` (a checkpoint folder, or a run's folder of them)."""
+    """``random``, ``scripted``, ``checkpoint:PATH`` (a checkpoint folder, or a run's folder of them) or ``run:ID``
+    (a run's stored pairs, read by ``app.store.run_segments``: the learner never opens the database)."""
     pairs: int = 100
     """Pairs to write (each takes two segments)."""
     seed: int = 0
@@ -142,7 +143,8 @@ def make_source(spec: str, env_name: str, env: Env, rng: np.random.Generator) ->
     """The source a ``--source`` spec names (``random``, ``scripted``, ``checkpoint:PATH``)."""
     kind, _, arg = spec.partition(":")
     if kind not in SOURCES:
-        hint = " (run:ID reads a run's buffer from the database: not in this release)" if kind == "run" else ""
+        # run:ID needs the database, which the learner never opens: app.store.run_segments serves it
+        hint = " (run:ID cuts a run's stored pairs: `preflab pairs make --db URL`)" if kind == "run" else ""
         raise ValueError(f"unknown source {spec!r}; use random, scripted or checkpoint:PATH{hint}")
     if kind != "checkpoint" and arg:
         raise ValueError(f"source {kind} takes no argument, not {spec!r}")

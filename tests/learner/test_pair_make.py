@@ -92,7 +92,7 @@ def test_a_checkpoints_actor_acts_deterministically(checkpoint):
     ("checkpoint:{root}", "holds an actor for 'walker_walk', not 'cartpole_swingup'"),
     ("checkpoint:/nowhere", "/nowhere is neither a checkpoint folder nor a folder holding one"),
     ("checkpoint:", "checkpoint needs a path"),
-    ("run:abc", "unknown source 'run:abc'; use random, scripted or checkpoint:PATH (run:ID reads"),
+    ("run:abc", "unknown source 'run:abc'; use random, scripted or checkpoint:PATH (run:ID cuts"),
     ("random:3", "source random takes no argument"),
 ])  # fmt: skip
 def test_bad_sources_say_why(checkpoint, source, why):

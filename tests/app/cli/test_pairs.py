@@ -110,7 +110,8 @@ def test_import_takes_a_labeled_pairs_file_and_refuses_a_bad_one_whole(made, tmp
 def test_a_failed_make_leaves_no_file(tmp_path):
     out = tmp_path / "never.jsonl.gz"
     for args, why in ((["--env", "walker_walk", "--source", "scripted"], "no scripted policy for walker_walk"),
-                      (["--env", "cartpole_swingup", "--source", "run:r1"], "(run:ID reads a run's buffer"),
+                      (["--env", "cartpole_swingup", "--source", "run:r1", "--db",
+                        f"sqlite:///{tmp_path / 'none.sqlite'}"], "no database at"),  # not made either
                       (["--env", "button-press", "--segment-length", "600"], "segment_length must be in 1..500")):
         r = invoke("pairs", "make", *args, "--pairs", "2", "--out", str(out))
         assert r.exit_code == 1 and why in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.output
