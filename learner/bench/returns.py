@@ -140,8 +140,11 @@ def _study_worker(cfg: RunConfig, run_dir: str, deadline: float | None, slice_st
     folder = Path(run_dir)
     folder.mkdir(parents=True, exist_ok=True)
     part, spent_file = folder / "metrics.jsonl", folder / "wall_s.json"
-    spent = json.loads(spent_file.read_text()) if spent_file.exists() else {"wall_s": 0.0, "eval_s": 0.0}
     resumed = latest_checkpoint(folder / "checkpoints") is not None
+    if not resumed:  # metrics without their checkpoints (a clone: checkpoints stay out of git): start over
+        part.unlink(missing_ok=True)
+        spent_file.unlink(missing_ok=True)
+    spent = json.loads(spent_file.read_text()) if spent_file.exists() else {"wall_s": 0.0, "eval_s": 0.0}
     learner = Learner.resume(cfg, folder / "checkpoints")  # a fresh learner when there is no checkpoint
     if resumed and part.exists():  # records after the checkpoint come again: keep those up to it only
         step = learner.step_count

@@ -68,3 +68,18 @@ def test_a_run_cut_into_slices_goes_on_from_each_checkpoint(tmp_path):
     fb = [e["env_step"] for e in result["records"] if e["event"] == "feedback"]
     assert fb == [e["env_step"] for e in whole["records"] if e["event"] == "feedback"]
     assert result["labels_used"] == whole["labels_used"] > 0
+
+
+def test_metrics_left_without_their_checkpoints_start_over(tmp_path):
+    """A partial run's metrics are in git, its checkpoints are not: a clone must not append a fresh run's
+    records to the old ones."""
+    from learner.bench.returns import _study_worker
+
+    cfg = arm_config(STUDY, STUDY.arms[0], 0, 1)
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "metrics.jsonl").write_text(json.dumps({"event": "eval", "env_step": 999_999}) + "\n")
+    (folder / "wall_s.json").write_text(json.dumps({"wall_s": 1e6, "eval_s": 0.0}))
+    result = _study_worker(cfg, str(folder), None)
+    assert result["steps"] == 300 and result["wall_s"] < 1e6
+    assert all(r.get("env_step", 0) <= 300 for r in result["records"])
