@@ -70,8 +70,12 @@ def _paper_study(env: str) -> Study:
 
 
 STUDIES: dict[str, Study] = {
-    # SAC on the true reward, 2 seeds, long: where on this machine has it learned the task? (step 1)
-    **{f"calibrate-{env}": Study(env, 200_000, 0, (SAC,), (0, 1)) for env in STUDY_ENVS},
+    # SAC on the true reward, 2 seeds: where on this machine has it learned the task? (step 1) 100k steps:
+    # button-press's seeds succeeded at every evaluation from 40k on at 80k, so 200k (the first plan) would
+    # have spent ~1.7 h of 2 cores deciding nothing. The replay buffer keeps the first plan's 200k rows (the
+    # button-press runs were checkpointed with it; it never wraps within 100k either way).
+    **{f"calibrate-{env}": Study(env, 100_000, 0, (SAC,), (0, 1), sets=(*EVAL, "replay_capacity=200000"))
+       for env in STUDY_ENVS},  # fmt: skip
     **{f"paper-{env}": _paper_study(env) for env in STUDY_ENVS},
 }
 
