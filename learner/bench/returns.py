@@ -69,6 +69,36 @@ def _paper_study(env: str) -> Study:
     return Study(env, loop.steps, loop.budget, RETURN_ARMS, tuple(range(5)), preset="paper")
 
 
+#: The CPU study's horizon per env, from its calibration (docs/benchmarks.md): the first multiple of 10k after
+#: SAC on the true reward had learned the task in both calibration seeds (button-press: success at every
+#: evaluation from 40k on). walker_walk's joins when its calibration has run.
+CPU_HORIZON = {"button-press": 50_000}
+#: One label budget per env, the paper's smallest for its family (Table hyper: 100/10 DMC, 400/10 Meta-World).
+CPU_BUDGET = {"button-press": (400, 10), "walker_walk": (100, 10)}
+SEEDS = tuple(range(5))
+
+
+def cpu_schedule(env: str, steps: int) -> tuple[str, ...]:
+    """The paper's feedback schedule shrunk to ``steps``: its feedback frequency and pre-training times
+    ``steps`` / its horizon, its budget and labels per session as they are (``CPU_BUDGET``), the random
+    warm-up (1,000 steps, SAC's too) unscaled; 20 evaluations over the run, B-Pref's 10 episodes."""
+    from learner.config import preset
+
+    paper = preset("paper", env).loop
+    scale = steps / paper.steps
+    budget, per_session = CPU_BUDGET[env]
+    return (f"feedback_every={round(paper.feedback_every * scale)}", f"unsup_steps={round(paper.unsup_steps * scale)}",
+            f"budget={budget}", f"queries_per_session={per_session}", f"eval_every={steps // 20}",
+            "eval_episodes=10")  # fmt: skip
+
+
+def _cpu_study(env: str) -> Study:
+    """The study at CPU scale: the calibrated horizon, the paper's schedule scaled to it, five paired seeds."""
+    steps = CPU_HORIZON[env]
+    sched = cpu_schedule(env, steps)
+    return Study(env, steps, CPU_BUDGET[env][0], RETURN_ARMS, SEEDS, sets=sched)
+
+
 STUDIES: dict[str, Study] = {
     # SAC on the true reward, 2 seeds: where on this machine has it learned the task? (step 1) 100k steps:
     # button-press's seeds succeeded at every evaluation from 40k on at 80k, so 200k (the first plan) would
@@ -76,6 +106,7 @@ STUDIES: dict[str, Study] = {
     # button-press runs were checkpointed with it; it never wraps within 100k either way).
     **{f"calibrate-{env}": Study(env, 100_000, 0, (SAC,), (0, 1), sets=(*EVAL, "replay_capacity=200000"))
        for env in STUDY_ENVS},  # fmt: skip
+    **{f"cpu-{env}": _cpu_study(env) for env in CPU_HORIZON},
     **{f"paper-{env}": _paper_study(env) for env in STUDY_ENVS},
 }
 

@@ -83,3 +83,17 @@ def test_metrics_left_without_their_checkpoints_start_over(tmp_path):
     result = _study_worker(cfg, str(folder), None)
     assert result["steps"] == 300 and result["wall_s"] < 1e6
     assert all(r.get("env_step", 0) <= 300 for r in result["records"])
+
+
+def test_the_cpu_study_shrinks_the_papers_schedule_to_its_horizon():
+    from learner.bench.returns import STUDIES, cpu_schedule
+
+    # button-press: the paper's 5,000-step feedback and 10,000 pre-training steps over 1M, here over 50k
+    assert cpu_schedule("button-press", 50_000) == ("feedback_every=250", "unsup_steps=500", "budget=400",
+                                                    "queries_per_session=10", "eval_every=2500", "eval_episodes=10")
+    assert cpu_schedule("walker_walk", 100_000)[:2] == ("feedback_every=4000", "unsup_steps=2000")  # 20k/10k of 500k
+    study = STUDIES["cpu-button-press"]
+    assert [a.name for a in study.arms] == ["sac", "pebble", "surf", "strapper-paper", "strapper"]
+    assert study.seeds == (0, 1, 2, 3, 4)
+    loop = arm_config(study, study.arms[1], 3, threads=1).loop
+    assert (loop.steps, loop.budget, loop.feedback_every, loop.seed) == (50_000, 400, 250, 3)
