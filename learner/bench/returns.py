@@ -299,18 +299,49 @@ def markdown(summary: dict) -> str:
     lines = [head, "",
              "Deterministic evaluation (mean action, true reward); bootstrap 95 % CIs over seeds; Δ paired by seed.",
              "",
-             "| arm | seeds | final return | IQM | final success | AUC (return) | Δ final return vs pebble | wall s |",
-             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "| arm | seeds | final return | IQM | final success | AUC (return) | Δ final return vs pebble | "
+             "Δ final success vs pebble | Δ AUC vs pebble | wall s |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     walls: dict[str, list[float]] = {}
     for r in summary["runs"]:
         walls.setdefault(r["method"], []).append(r["wall_s"])
     for arm, m in summary["methods"].items():
         fr = m.get("final_return", {})
-        vs = m.get("vs_pebble", {}).get("final_return")
-        delta = "—"
-        if vs and vs["ci"][0] is not None:
-            delta = f"{vs['diff']:+.3g} [{vs['ci'][0]:+.3g}, {vs['ci'][1]:+.3g}] {vs['verdict']}"
+        deltas = [_delta(m.get("vs_pebble", {}).get(k)) for k in ("final_return", "final_success", "auc")]
         lines.append(f"| {arm} | {fr.get('seeds', 0)} | {_fmt(fr)} | {_fmt(fr, 'iqm')} | "
-                     f"{_fmt(m.get('final_success'))} | {_fmt(m.get('auc'))} | {delta} | "
+                     f"{_fmt(m.get('final_success'))} | {_fmt(m.get('auc'))} | {' | '.join(deltas)} | "
                      f"{sum(walls.get(arm, [])):,.0f} |")  # fmt: skip
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + ["", *_what_it_did(summary)]) + "\n"
+
+
+def _delta(vs: dict | None) -> str:
+    """A paired difference as "+d [lo, hi] verdict", or — without one."""
+    if not vs or vs["ci"][0] is None:
+        return "—"
+    return f"{vs['diff']:+.3g} [{vs['ci'][0]:+.3g}, {vs['ci'][1]:+.3g}] {vs['verdict']}"
+
+
+def _mean(values: list) -> float | None:
+    kept = [float(v) for v in values if v is not None]
+    return sum(kept) / len(kept) if kept else None
+
+
+def _what_it_did(summary: dict) -> list[str]:
+    """Per arm, means over seeds: labels used, the last fit's reward accuracy on held-out pairs, pseudo-labels
+    kept per session and how many agreed with the true reward, the student's lowest train accuracy."""
+    lines = ["What the reward learner did (means over seeds; pseudo-labels per session, their agreement with "
+             "the true reward; the lowest train accuracy of any session's fit):", "",
+             "| arm | labels used | final reward accuracy | pseudo-labels / session | their accuracy | "
+             "lowest train accuracy |", "|---|---|---|---|---|---|"]  # fmt: skip
+    by_arm: dict[str, list[dict]] = {}
+    for r in summary["runs"]:
+        by_arm.setdefault(r["method"], []).append(r)
+    for arm, runs in by_arm.items():
+        sessions = [s for r in runs for s in r.get("sessions", [])]
+        lowest = [min((s["train_accuracy"] for s in r.get("sessions", []) if s.get("train_accuracy") is not None),
+                      default=None) for r in runs]  # fmt: skip
+        cells = [_mean([r.get("labels_used") for r in runs]), _mean([r.get("reward_accuracy") for r in runs]),
+                 _mean([s.get("pseudo_labels") for s in sessions]),
+                 _mean([s.get("pseudo_label_accuracy") for s in sessions]), _mean(lowest)]  # fmt: skip
+        lines.append(f"| {arm} | " + " | ".join("—" if c is None else f"{c:.3g}" for c in cells) + " |")
+    return lines

@@ -23,6 +23,8 @@ def test_a_study_runs_in_slices_and_reports_from_its_journal(tmp_path):
     assert summary["methods"]["sac"]["vs_pebble"]["final_return"]["seeds"] == 2
     table = (tmp_path / "table.md").read_text()
     assert "| sac | 2 |" in table and "| pebble | 2 |" in table
+    did = table.split("What the reward learner did")[1]
+    assert "| pebble | 20 |" in did and "| sac | 0 | — |" in did  # both seeds used the budget; sac fits nothing
     assert (tmp_path / "eval.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # --report-only runs nothing and writes the same summary
     again_summary = run_study("tiny", tmp_path, study=STUDY, report_only=True, show_progress=False)
