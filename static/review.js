@@ -1,6 +1,7 @@
 // Review of a run's labels: one page of answers sorted on the server (disagreement, spread, ...), the pair
 // of a row with the model's per-step reward under each clip (an oracle run's pair is rendered when opened),
-// per row "make gold" / "exclude", and the newest pseudo-label sample (static/pseudo.js).
+// per row "make gold" / "exclude" (a person's answer, or an oracle run's), and the newest pseudo-label sample
+// (static/pseudo.js).
 import { button } from "./ui.js";
 import { mountPair } from "./strips.js";
 import { mountPseudo } from "./pseudo.js";
@@ -95,10 +96,15 @@ function rowOf(run, row) {
   gold.disabled = !["left", "right"].includes(row.choice) || !row.ready || Boolean(row.gold_answer);
   gold.title = row.ready ? "Make the pair gold with this answer (learner's order): it then checks every annotator"
     : "no clips rendered yet: Show renders them";
+  const oracle = row.source === "oracle" && row.oracle_pair; // an oracle run's answer the researcher judges wrong
   const exclude = button(row.excluded ? "Excluded" : "Exclude", () => act(
-    `/api/labels/${row.label_id}/exclude`, undefined, `Answer ${row.label_id} excluded; the learner is told.`));
-  exclude.disabled = row.excluded || row.source !== "human";
-  if (row.source !== "human") exclude.title = "an oracle's answer is the run's teacher: it cannot be excluded";
+    `/api/labels/${row.label_id}/exclude`, undefined, (d) => (d.answered_as_skip
+      ? `Oracle answer ${row.label_id} excluded; the learner drops it (a skip): an oracle pair is never asked again.`
+      : `Answer ${row.label_id} excluded; its pair is asked again and the learner is told.`)));
+  exclude.disabled = row.excluded || !(row.source === "human" || oracle);
+  exclude.title = row.source === "human" ? "Exclude this answer: its pair is asked again; the learner drops it"
+    : oracle ? "Exclude this oracle answer: the learner drops it (as a skip); an oracle pair is never asked again"
+      : "a mixed run's oracle audit never reaches the learner: nothing to exclude";
   const show = button("Show", () => showPair(row.pair_id));
   actions.append(show, gold, exclude);
   tr.append(pair, cell(row.annotator), cell(NAMES[row.pressed] + (row.swapped ? " (swapped)" : "")),
@@ -109,7 +115,8 @@ function rowOf(run, row) {
 
 async function act(url, body, ok) {
   const { status, data } = await api("POST", url, body ?? {});
-  $("review-status").textContent = status < 300 ? ok : (data && data.error) || `Refused (${status}).`;
+  $("review-status").textContent = status < 300 ? (typeof ok === "function" ? ok(data) : ok)
+    : (data && data.error) || `Refused (${status}).`;
   await load();
   if (selected) showPair(selected);
 }

@@ -20,7 +20,8 @@ database, so the learner never sees Flask or SQL and never blocks on a person:
   taken back); y is the mean of the k answers' y, NaN if all k skipped. For an oracle pair, its one
   oracle label. **Oracle labels on human pairs (mixed-mode audits) are never fed to the learner**: the
   run asked people, and the audit exists to measure them, not to replace them; feeding both would also
-  count one query twice. Likewise human labels on an oracle pair are ignored. A human pair whose
+  count one query twice. Likewise human labels on an oracle pair are ignored; an oracle label a researcher
+  excluded comes back as a skip (NaN), at once or, if already delivered, after ``withdrawn``. A human pair whose
   clips could not be rendered (``render_status='failed'``) comes back once as a skip (NaN), so the
   learner, which asks again only when nothing is outstanding, is never stuck on it.
 
@@ -100,6 +101,7 @@ class SQLTeacher:
         self.partial: dict[str, list[str]] = {}  # pair id -> choices seen so far (k > 1)
         self.given_up: set[str] = set()  # pairs whose render failed, reported as skips
         self.withdrawn_labels: set[int] = set()  # excluded labels already reported by ``withdrawn``
+        self.skips_owed: list[str] = []  # withdrawn oracle pairs: the next poll answers each as a skip
 
     # ----- the learner's side -----
 
@@ -148,12 +150,17 @@ class SQLTeacher:
                 .where(Pair.run_id == self.run_id, Label.id > self.cursor)
                 .order_by(Label.id)
             ).all()
-        out = self._unrenderable()
+        out = self._unrenderable() + [(pid, mean_y([])) for pid in self.skips_owed]
+        self.skips_owed = []
         for label_id, pair_id, source, choice, created_at, excluded, wanted, meta in rows:
             answered_by = (meta or {}).get("teacher", "human")
             if source == "human" and created_at >= settled_before:
                 break  # not final yet (it may be undone); look again from here next time
             self.cursor = label_id
+            if excluded and source == "oracle" and answered_by == "oracle":
+                self.withdrawn_labels.add(label_id)  # a researcher excluded it before it was delivered
+                out.append((pair_id, mean_y([])))  # nobody else answers an oracle pair: a skip
+                continue
             if excluded or answered_by == "gold":
                 continue  # an excluded annotator's answer; gold pairs only measure annotators
             if (source == "oracle") != (answered_by == "oracle"):
@@ -219,13 +226,15 @@ class SQLTeacher:
         return PairBatch(seg(sides["left"]), seg(sides["right"]))
 
     def state_dict(self) -> dict:
-        """JSON-able: the label cursor, the partial answers of k>1 pairs, the audit and oracle RNGs."""
+        """JSON-able: the label cursor, the partial answers of k>1 pairs, what was withdrawn and the skips owed
+        for it, the audit and oracle RNGs."""
         orng = getattr(self.oracle, "rng", None)
         return {
             "cursor": self.cursor,
             "partial": {k: list(v) for k, v in self.partial.items()},
             "given_up": sorted(self.given_up),
             "withdrawn_labels": sorted(self.withdrawn_labels),
+            "skips_owed": list(self.skips_owed),
             "rng": self.rng.bit_generator.state,
             "oracle_rng": orng.bit_generator.state if orng is not None else None,
             "oracle_margin": getattr(self.oracle, "margin", None),
@@ -237,6 +246,7 @@ class SQLTeacher:
         self.partial = {k: list(v) for k, v in d.get("partial", {}).items()}
         self.given_up = set(d.get("given_up", []))
         self.withdrawn_labels = {int(x) for x in d.get("withdrawn_labels", [])}
+        self.skips_owed = list(d.get("skips_owed", []))
         if d.get("rng") is not None:
             self.rng.bit_generator.state = d["rng"]
         orng = getattr(self.oracle, "rng", None)

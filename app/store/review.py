@@ -5,7 +5,8 @@ Disagreement is ``|P − y|``: the newest fit's ensemble-mean P[left ≻ right] 
 right 0, equal 0.5; both in the learner's order, so it is the same number in the order the person saw).
 Spread is the std of P across the ensemble's members. Skips and pairs no fit has seen yet have neither;
 they sort last either way. Rows are answers on the run's ordinary pairs (answers on gold copies only
-measure annotators); a pair with a gold copy is "gold" and carries its known answer.
+measure annotators); a pair with a gold copy is "gold" and carries its known answer. ``oracle_pair``: the pair
+was asked of the oracle teacher (its oracle answer can be excluded; a mixed run's oracle audit cannot).
 """
 
 from __future__ import annotations
@@ -88,8 +89,9 @@ def review(s: Session, rq: ReviewQuery) -> dict:
     q = q.order_by(order.nulls_last(), Label.id).offset((rq.page - 1) * rq.per_page).limit(rq.per_page)
     total = s.exec(_filtered(select(func.count()), rq, fit, count=True)).scalar_one()
     found = s.exec(q).all()
-    ready = set(s.exec(select(Pair.id).where(Pair.id.in_({r[1] for r in found}), Pair.render_status == "ready"))
-                .scalars())  # fmt: skip
+    shown = s.exec(select(Pair.id, Pair.render_status, Pair.meta).where(Pair.id.in_({r[1] for r in found}))).all()
+    ready = {pid for pid, status, _ in shown if status == "ready"}
+    oracle = {pid for pid, _, meta in shown if (meta or {}).get("teacher") == "oracle"}  # an oracle run's pairs
     rows = []
     for lid, pid, choice, swapped, excluded, source, at, ms, who, p, spread, dis, gold in found:
         rows.append({
@@ -97,7 +99,7 @@ def review(s: Session, rq: ReviewQuery) -> dict:
             "swapped": bool(swapped), "pressed": SWAP_CHOICE[choice] if swapped else choice,
             "p_left": _r(p), "p_shown_left": _r(None if p is None else (1.0 - p if swapped else p)),
             "p_std": _r(spread), "disagreement": _r(dis), "gold_answer": gold, "excluded": bool(excluded),
-            "created_at": iso_z(at), "response_ms": ms, "ready": pid in ready,
+            "created_at": iso_z(at), "response_ms": ms, "ready": pid in ready, "oracle_pair": pid in oracle,
         })  # fmt: skip
     return {"rows": rows, "total": total, "page": rq.page, "per_page": rq.per_page, "fit": fit}
 

@@ -1,5 +1,5 @@
 """Accounts: creating one with a random password (only its hash stored), checking a login, excluding one
-(or one of its answers)."""
+(or one of its answers, or an oracle's answer the researcher judges wrong)."""
 
 from __future__ import annotations
 
@@ -111,18 +111,27 @@ def _set_aside(s: Session, label: Label) -> bool:
 
 
 def exclude_label(s: Session, label_id: int) -> dict:
-    """Exclude one person's answer, as excluding its annotator excludes each of theirs (``set_excluded``),
-    their other answers untouched. LookupError for an unknown label; ValueError for an oracle's answer (an
-    oracle pair is never asked again, so its learner would wait for ever) or an answer on a gold pair
-    (those only measure annotators and never reach a learner). Excluding an excluded answer changes nothing."""
+    """Exclude one answer. A person's, as excluding its annotator excludes each of theirs (``set_excluded``),
+    their other answers untouched: its pair is reopened. An oracle's on an oracle pair (one the researcher
+    judges wrong): flagged, nothing reopened (an oracle pair is never asked of people), and the run's
+    ``SQLTeacher`` answers the pair as a skip instead, so its learner drops the answer (``withdrawals``).
+    LookupError for an unknown label; ValueError for an answer on a gold pair (those only measure annotators and
+    never reach a learner) or a mixed run's oracle audit of a person's pair (never given to the learner either).
+    Excluding an excluded answer changes nothing. ``answered_as_skip``: whether the learner gets a skip."""
     label = s.get(Label, label_id)
     if label is None:
         raise LookupError(f"no label {label_id}")
-    if label.source != "human":
-        raise ValueError("only a person's answer can be excluded; an oracle answer is the run's teacher")
     pair = s.get(Pair, label.pair_id)
     if pair is not None and pair.gold_answer is not None:
         raise ValueError("answers on gold pairs never reach the learner; exclude the annotator instead")
-    reopened = False if label.excluded else _set_aside(s, label)
+    oracle = label.source == "oracle" and pair is not None and (pair.meta or {}).get("teacher") == "oracle"
+    if label.source != "human" and not oracle:
+        raise ValueError("an oracle's audit of a person's pair never reaches the learner: nothing to exclude")
+    if oracle:
+        label.excluded, reopened = True, False
+        s.add(label)
+    else:
+        reopened = False if label.excluded else _set_aside(s, label)
     s.flush()
-    return {"label_id": label_id, "pair_id": label.pair_id, "excluded": True, "pair_reopened": reopened}
+    return {"label_id": label_id, "pair_id": label.pair_id, "excluded": True, "pair_reopened": reopened,
+            "answered_as_skip": oracle}  # fmt: skip

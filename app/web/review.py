@@ -103,7 +103,8 @@ def _clip_urls(view: dict) -> dict:
 
 @bp.post("/api/labels/<int:label_id>/exclude")
 def exclude_label(label_id: int):
-    """Exclude one answer: kept and flagged, its pair reopened, the learner told if it had it."""
+    """Exclude one answer: kept and flagged, the learner told if it had it; a person's reopens its pair, an oracle
+    run's is answered to the learner as a skip (``answered_as_skip``). 409 for a gold pair's answer."""
     try:
         return jsonify(db.write(users.exclude_label, label_id))
     except LookupError as exc:

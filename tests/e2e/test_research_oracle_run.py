@@ -2,10 +2,13 @@
 in process, as ``preflab serve --teacher oracle`` runs it), its pseudo-label sample rendered by a render worker and
 shown with confidence and the simulator's verdict, the review sorted by disagreement putting planted wrong labels
 (oracle answers flipped in SQL after the fit) first, an oracle pair's clips rendered when it is opened, with strips
-in sync with both clips, and make-gold from its row. 1280×800 screenshots go to docs/screenshots/research_view/."""
+in sync with both clips, make-gold from its row, and excluding a planted wrong label from its row: flagged in SQL,
+shown on the row, and turned by the run's teacher into a skip the learner takes in place of it (never asked again).
+1280×800 screenshots go to docs/screenshots/research_view/."""
 
 from __future__ import annotations
 
+import math
 import sqlite3
 import threading
 from pathlib import Path
@@ -82,7 +85,7 @@ def oracle_run(tmp_path):
     thread = threading.Thread(target=srv.run, daemon=True)
     thread.start()
     yield {"url": f"http://127.0.0.1:{srv.effective_port}", "password": password, "db": engine.url.database,
-           "planted": planted}  # fmt: skip
+           "planted": planted, "teacher": teacher}  # fmt: skip
     srv.close()
     stop.set()
     worker.join(timeout=30)
@@ -135,11 +138,25 @@ def test_an_oracle_strapper_run_on_the_research_view(oracle_run):
         gold = first.locator("button", has_text="Gold:")
         page.wait_for_function("() => [...document.querySelectorAll('#review-table tbody tr:first-child button')]"
                                ".some(b => b.textContent.startsWith('Gold:') && !b.disabled)")  # fmt: skip
-        assert first.locator("button", has_text="Exclude").is_disabled()  # an oracle's answer is the run's teacher
         with page.expect_response(lambda r: r.url.endswith(f"/api/runs/{RUN}/gold")) as resp:
             gold.click()
         assert resp.value.status == 201
         page.wait_for_function("() => document.getElementById('review-status').textContent.includes('gold')")
+        # The other planted wrong label, excluded from its row: the oracle's answer, judged wrong by the researcher.
+        second = page.locator(f"#review-table tbody tr[data-pair-id='{top[1]}']")
+        exclude = second.locator("button", has_text="Exclude")
+        assert exclude.is_enabled() and "never asked again" in exclude.get_attribute("title")
+        with page.expect_response(lambda r: r.url.endswith("/exclude")) as resp:
+            exclude.click()
+        assert resp.value.status == 200 and resp.value.json()["answered_as_skip"] is True
+        page.wait_for_function(f"() => document.querySelector(\"#review-table tbody tr[data-pair-id='{top[1]}']\")"
+                               ".classList.contains('excluded')")  # fmt: skip
+        last = second.locator("button").last
+        excluded_row = {"status": page.inner_text("#review-status"), "button": last.inner_text(),
+                        "disabled": last.is_disabled(),
+                        "style": second.evaluate("tr => getComputedStyle(tr.cells[0]).textDecorationLine")}  # fmt: skip
+        page.evaluate("() => window.scrollTo(0, 0)")
+        page.screenshot(path=str(SHOTS / "oracle_excluded_1280x800.png"))
         # The pseudo-label sample: 20 rendered cards, the teacher's wrong answers first and red.
         page.wait_for_function("() => document.querySelectorAll('#pseudo-grid .pseudo-card video').length === 40"
                                " && [...document.querySelectorAll('#pseudo-grid video')].every(v => v.readyState >= 2)",
@@ -180,3 +197,16 @@ def test_an_oracle_strapper_run_on_the_research_view(oracle_run):
     assert playing["t"][0] > 0.2 and abs(playing["t"][0] - playing["t"][1]) < 0.15, playing  # both clips, together
     assert opened.startswith("Model (fit 1, env step "), opened
     assert gold_of == [(top[0],)], gold_of  # the first row's pair, made gold from its row
+    # Excluded from its row: flagged in SQL, nothing reopened, the row says so, and the teacher takes it back.
+    assert "learner drops it (a skip)" in excluded_row["status"] and excluded_row["button"] == "Excluded", excluded_row
+    assert excluded_row["disabled"] and "line-through" in excluded_row["style"], excluded_row
+    con = sqlite3.connect(srv["db"])
+    flags = con.execute("SELECT excluded FROM labels WHERE pair_id = ?", (top[1],)).fetchall()
+    kept = con.execute("SELECT count(*) FROM labels WHERE excluded = 0 AND source = 'oracle'").fetchone()
+    pair = con.execute("SELECT labels_wanted, labels_count FROM pairs WHERE id = ?", (top[1],)).fetchone()
+    con.close()
+    assert flags == [(1,)] and kept == (9,) and pair == (0, 0), (flags, kept, pair)
+    teacher = srv["teacher"]
+    assert teacher.withdrawn() == [top[1]] and teacher.withdrawn() == []  # the learner is told, once
+    ((pid, y),) = teacher.poll()  # and at its next poll it gets a skip for the pair, nothing more
+    assert pid == top[1] and math.isnan(y) and teacher.poll() == []

@@ -134,7 +134,8 @@ def test_excluding_one_answer_withdraws_it_from_the_learner(engine, run, clock, 
         lid = s.exec(select(Label.id).where(Label.pair_id == ids[2], Label.annotator_id == ann[0])).scalar_one()
         others = s.exec(select(Label.id).where(Label.annotator_id == ann[0], Label.id != lid)).scalars().all()
     out = transact(engine, exclude_label, lid)
-    assert out == {"label_id": lid, "pair_id": ids[2], "excluded": True, "pair_reopened": True}
+    assert out == {"label_id": lid, "pair_id": ids[2], "excluded": True, "pair_reopened": True,
+                   "answered_as_skip": False}  # fmt: skip
     assert transact(engine, exclude_label, lid)["pair_reopened"] is False  # twice changes nothing
     assert teacher.withdrawn() == [ids[2]]  # the learner is told, as for an excluded annotator
     with Session(engine) as s:
@@ -146,16 +147,24 @@ def test_excluding_one_answer_withdraws_it_from_the_learner(engine, run, clock, 
         transact(engine, exclude_label, 10**6)
 
 
-def test_an_oracle_answer_cannot_be_excluded_but_is_reviewed(engine, run, clock):  # noqa: F811 - the fixture
+def test_an_oracle_answer_is_reviewed_and_excluded_without_reopening(engine, run, clock):  # noqa: F811 - the fixture
     teacher = OracleSQLTeacher(engine, run, "cartpole_swingup", H, ScriptedTeacher(TeacherConfig(), 0), clock=clock)
     ids = teacher.submit(batch(3))
+    assert len(teacher.poll()) == 3  # delivered
     SQLSink(engine, run, clock=clock).write_beliefs(beliefs_for(ids, 1))
     with Session(engine) as s:
         page = review(s, ReviewQuery(run, annotator="oracle"))
-        lid = page["rows"][0]["label_id"]
+        row = page["rows"][0]
     assert page["total"] == 3 and {r["source"] for r in page["rows"]} == {"oracle"}
-    with pytest.raises(ValueError, match="oracle"):
-        transact(engine, exclude_label, lid)
+    assert all(r["oracle_pair"] for r in page["rows"])
+    out = transact(engine, exclude_label, row["label_id"])
+    assert (out["excluded"], out["pair_reopened"], out["answered_as_skip"]) == (True, False, True)
+    with Session(engine) as s:
+        assert s.get(Pair, row["pair_id"]).labels_wanted == 0  # never asked of people
+        again = next(r for r in review(s, ReviewQuery(run))["rows"] if r["label_id"] == row["label_id"])
+        assert again["excluded"] is True
+    assert teacher.withdrawn() == [row["pair_id"]]  # the learner is told, and gets a skip at the next poll
+    assert teacher.poll() == [(row["pair_id"], pytest.approx(float("nan"), nan_ok=True))]
 
 
 @pytest.mark.slow

@@ -152,6 +152,43 @@ def test_a_researcher_reviews_makes_gold_and_excludes_from_a_row(app, client_as,
     assert send(res, f"/api/labels/{oid}/exclude").status_code == 409
 
 
+def test_an_oracle_runs_answer_is_excluded_from_its_row_and_a_gold_pairs_is_refused(client_as, add_pairs, engine,
+                                                                                     send):  # fmt: skip
+    oracle_pid, human_pid = add_pairs(2)
+    with Session(engine) as s:  # as the oracle teacher writes its pairs and answers
+        p = s.get(Pair, oracle_pid)
+        p.meta, p.labels_wanted, p.render_status = {**(p.meta or {}), "teacher": "oracle"}, 0, "imported"
+        oracle = Label(pair_id=oracle_pid, annotator_id=None, source="oracle", oracle_spec="oracle", choice="left")
+        audit = Label(pair_id=human_pid, annotator_id=None, source="oracle", oracle_spec="oracle", choice="left")
+        s.add_all([oracle, audit])
+        s.commit()
+        oid, aid = oracle.id, audit.id
+    res = client_as("researcher")
+    by_id = {r["label_id"]: r for r in res.get("/api/review/run1").get_json()["rows"]}
+    assert by_id[oid]["oracle_pair"] is True and by_id[aid]["oracle_pair"] is False and not by_id[oid]["excluded"]
+    out = send(res, f"/api/labels/{oid}/exclude")
+    assert out.status_code == 200
+    assert out.get_json() == {"label_id": oid, "pair_id": oracle_pid, "excluded": True, "pair_reopened": False,
+                              "answered_as_skip": True}  # fmt: skip
+    assert next(r for r in res.get("/api/review/run1").get_json()["rows"] if r["label_id"] == oid)["excluded"]
+    with Session(engine) as s:  # nothing reopened: nobody is ever asked an oracle pair
+        p = s.get(Pair, oracle_pid)
+        assert (p.labels_wanted, p.labels_count, p.render_status) == (0, 0, "imported")
+    assert send(res, f"/api/labels/{oid}/exclude").status_code == 200  # again: nothing changes
+    assert send(res, f"/api/labels/{aid}/exclude").status_code == 409  # a mixed run's audit never reached it
+    assert send(client_as("annotator"), f"/api/labels/{oid}/exclude").status_code == 403
+    # A gold pair's answer (oracle or person) only measures annotators: refused, and says why.
+    assert send(res, "/api/runs/run1/gold", {"pair_id": human_pid, "answer": "left"}).status_code == 201
+    with Session(engine) as s:
+        gold = s.exec(select(Pair).where(Pair.gold_of == human_pid)).scalar_one()
+        on_gold = Label(pair_id=gold.id, annotator_id=None, source="oracle", oracle_spec="oracle", choice="left")
+        s.add(on_gold)
+        s.commit()
+        gid = on_gold.id
+    refused = send(res, f"/api/labels/{gid}/exclude")
+    assert refused.status_code == 409 and "gold" in refused.get_json()["error"]
+
+
 def test_pseudo_label_pairs_are_never_offered_to_annotators(client_as, add_pairs, engine, send):
     (pid,) = add_pairs(1)
     plant(engine, [pid])  # three rendered pseudo-label pairs beside the one ordinary pair
