@@ -1,7 +1,8 @@
-// The pseudo-labels of a run's newest self-training fit (GET /api/review/<run>/pseudo): per pair both clips side
+// The pseudo-labels of a run's self-training fit (GET /api/review/<run>/pseudo[?fit=N]): per pair both clips side
 // by side, played together, the teacher's soft label and confidence, the student's final P and the simulator's
 // own preference. A card whose teacher the simulator contradicts is red, says so, and comes first. Looked at
-// again every 2 s while pairs are being rendered, else every 15 s (a later fit brings a new sample).
+// again every 2 s while pairs are being rendered, else every 15 s (a later fit brings a new sample). A picker
+// (a plain <select>: arrow keys, type-ahead) shows the newest fit's, following new fits, or an earlier kept one.
 const fmt = (x) => (x === null || x === undefined ? "–" : x.toFixed(2));
 const POLL_MS = 2000;
 const IDLE_MS = 15000;
@@ -82,22 +83,58 @@ function card(row, onOpen) {
 function summary(view) {
   if (!view.fit) return "No pseudo-labels yet: they come after the first fit of a self-training method (ns, strapper).";
   const n = view.pairs.length;
-  return `Fit ${view.fit} (env step ${view.env_step.toLocaleString()}), round ${view.round}: ${n} of the`
+  const newest = view.fits.length ? view.fits[0].fit : view.fit;
+  return `Fit ${view.fit}${view.fit === newest ? "" : ` (an earlier fit; the newest is ${newest})`}`
+    + ` (env step ${view.env_step.toLocaleString()}), round ${view.round}: ${n} of the`
     + ` ${view.kept.toLocaleString()} pseudo-labels the teacher kept (of ${view.candidates.toLocaleString()} unlabeled`
     + ` pairs) · the simulator disagrees with ${view.disagree}, agrees with ${view.agree}`
     + `${view.ties ? `, ties ${view.ties}` : ""} · ${view.rendered} of ${n} rendered`;
 }
 
+// The picker's options: the newest fit (followed as new fits come), then every kept fit, newest first.
+function fillPicker(picker, view, chosen, notice) {
+  const sig = JSON.stringify(view.fits);
+  if (picker.select.dataset.fits !== sig) {
+    picker.select.dataset.fits = sig;
+    const newest = view.fits.length ? ` (fit ${view.fits[0].fit})` : "";
+    picker.select.replaceChildren(new Option(`the newest fit${newest}`, ""), ...view.fits.map((f) => new Option(
+      `fit ${f.fit} · env step ${f.env_step.toLocaleString()} · ${f.pairs} pairs, teacher wrong on ${f.disagree}`,
+      String(f.fit))));
+  }
+  picker.select.value = chosen === null ? "" : String(chosen);
+  picker.note.textContent = notice + (view.fits.length ? `${view.fits.length} kept: a run keeps the samples of its`
+    + ` newest ${view.keep_fits} fits (older ones are pruned)` : "");
+}
+
 // Fill `grid` (and `summaryEl`) with `run`'s sample; `api(method, url)` as review.js's; `onOpen(row)` plays a
-// pair with its strips. Returns a function that stops the polling.
-export function mountPseudo(grid, summaryEl, run, api, onOpen) {
+// pair with its strips; `picker` ({select, note}) chooses the fit. Returns a function that stops the polling.
+export function mountPseudo(grid, summaryEl, run, api, onOpen, picker) {
   let timer = 0;
   let stopped = false;
   let fit = null;
+  let chosen = null; // null: the newest fit, whichever it is
+  let notice = ""; // why the picker went back to the newest fit
+  const listening = new AbortController();
+  picker.select.dataset.fits = "";
+  picker.select.addEventListener("change", () => {
+    chosen = picker.select.value ? Number(picker.select.value) : null;
+    notice = "";
+    clearTimeout(timer);
+    load();
+  }, { signal: listening.signal });
   async function load() {
-    const { status, data } = await api("GET", `/api/review/${encodeURIComponent(run)}/pseudo`);
-    if (stopped) return;
+    const asked = chosen;
+    const query = asked === null ? "" : `?fit=${asked}`;
+    const { status, data } = await api("GET", `/api/review/${encodeURIComponent(run)}/pseudo${query}`);
+    if (stopped || asked !== chosen) return; // stopped, or another fit was picked meanwhile
+    if (status === 404 && asked !== null) { // pruned since it was listed: back to the newest
+      chosen = null;
+      notice = `Fit ${asked}'s sample was pruned since; showing the newest. `;
+      load();
+      return;
+    }
     if (status !== 200) { summaryEl.textContent = (data && data.error) || `Could not load (${status}).`; return; }
+    fillPicker(picker, data, chosen, notice);
     summaryEl.textContent = summary(data);
     const have = new Map([...grid.children].map((c) => [c.dataset.pairId, c]));
     if (data.fit !== fit) { grid.replaceChildren(); have.clear(); fit = data.fit; }
@@ -111,5 +148,5 @@ export function mountPseudo(grid, summaryEl, run, api, onOpen) {
     timer = setTimeout(load, rendering ? POLL_MS : IDLE_MS); // idle: a later fit's sample replaces this one
   }
   load();
-  return () => { stopped = true; clearTimeout(timer); };
+  return () => { stopped = true; clearTimeout(timer); listening.abort(); };
 }

@@ -1,7 +1,7 @@
 // Review of a run's labels: one page of answers sorted on the server (disagreement, spread, ...), the pair
 // of a row with the model's per-step reward under each clip (an oracle run's pair is rendered when opened),
-// per row "make gold" / "exclude" (a person's answer, or an oracle run's), and the newest pseudo-label sample
-// (static/pseudo.js).
+// per row "make gold" / "exclude" (a person's answer, or an oracle run's), and the pseudo-label sample of
+// the newest or an earlier kept fit (static/pseudo.js).
 import { button } from "./ui.js";
 import { mountPair } from "./strips.js";
 import { mountPseudo } from "./pseudo.js";
@@ -57,7 +57,8 @@ async function load() {
   if (pseudoRun !== run) {
     if (stopPseudo) stopPseudo();
     pseudoRun = run;
-    stopPseudo = mountPseudo($("pseudo-grid"), $("pseudo-summary"), run, api, showPseudo);
+    stopPseudo = mountPseudo($("pseudo-grid"), $("pseudo-summary"), run, api, showPseudo,
+      { select: $("pseudo-fit"), note: $("pseudo-kept") });
   }
 }
 

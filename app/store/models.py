@@ -300,7 +300,7 @@ class PairBelief(SQLModel, table=True):
 class PseudoSample(SQLModel, table=True):
     """One pseudo-label of a fit's watched sample (``learner.metrics.PseudoLabels``): its pair is a ``Pair`` row
     (``meta.teacher = "pseudo"``, ``labels_wanted = 0``) that the render workers render and no queue serves.
-    Versioned by ``fit``; ``app.store.pseudo`` keeps a run's newest ``KEEP_FITS`` fits. Researchers only."""
+    Versioned by ``fit``; ``app.store.pseudo`` keeps a run's newest ``KEEP_SAMPLE_FITS`` fits. Researchers only."""
 
     __tablename__ = "pseudo_samples"
     __table_args__ = (Index("ix_pseudo_samples_run_fit", "run_id", "fit"),)  # a run's newest fit; pruning

@@ -6,10 +6,12 @@ The learner hands its sink a ``learner.metrics.PseudoLabels`` after each self-tr
 make its clips (after every pair a person waits for, ``app.render.worker``) while no queue can hand it out:
 each serves only pairs with ``labels_count < labels_wanted`` or gold copies, and ``gold.make_gold`` refuses
 it. Beside it one ``PseudoSample`` row: the teacher's soft label and confidence, the student's P and strips
-(float16, as ``pair_beliefs``), the simulator's answer. A run keeps its newest ``KEEP_FITS`` fits (older
-samples leave with their pairs); a learner that starts over from an earlier fit replaces the newer ones.
+(float16, as ``pair_beliefs``), the simulator's answer. A run keeps its newest ``KEEP_SAMPLE_FITS`` fits (older
+samples leave with their pairs); a learner that starts over from an earlier fit replaces the newer ones. That is
+more than the beliefs keep (``beliefs.KEEP_FITS``, a row per labeled pair a fit): a sample is 20 pairs a fit, and
+a researcher browses back through them (``pseudo_fits``) to see how the teacher's pseudo-labels changed.
 
-Only researchers' routes read these (``pseudo_view``).
+Only researchers' routes read these (``pseudo_view``, ``pseudo_fits``).
 """
 
 from __future__ import annotations
@@ -20,16 +22,18 @@ from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
-from sqlalchemy import delete, func, insert, select
+from sqlalchemy import and_, case, delete, func, insert, or_, select
 from sqlmodel import Session
 
-from app.store.beliefs import KEEP_FITS, decode_strips, encode_strips, true_strips
+from app.store.beliefs import decode_strips, encode_strips, true_strips
 from app.store.models import PSEUDO_TEACHER, Pair, PseudoSample, Run
 from app.store.payload import encode_payload, pair_arrays
 
 #: ``Pair.meta["teacher"]`` of a pseudo-label's pair (beside "human", "oracle" and "gold").
 PSEUDO = PSEUDO_TEACHER
 SIDE = {1.0: "left", 0.0: "right"}
+#: A run's newest fits whose samples are kept (the page says so); older ones leave with their pairs.
+KEEP_SAMPLE_FITS = 5
 
 
 def pseudo_pair_id(run_id: str, fit: int, i: int, arrays: dict[str, np.ndarray]) -> str:
@@ -56,7 +60,7 @@ def _drop(s: Session, run_id: str, *where) -> int:
 
 def write_pseudo_labels(s: Session, run_id: str, sample: Any, blobs: list[bytes], now: datetime) -> int:
     """Store one fit's ``PseudoLabels`` (``blobs``: ``payloads(sample)``), dropping the run's samples of this fit
-    or later and of fits older than ``KEEP_FITS``; returns how many were written (0 for an unknown run)."""
+    or later and of fits older than ``KEEP_SAMPLE_FITS``; returns how many were written (0 for an unknown run)."""
     run = s.get(Run, run_id)
     if run is None:
         return 0
@@ -81,13 +85,26 @@ def write_pseudo_labels(s: Session, run_id: str, sample: Any, blobs: list[bytes]
     s.flush()  # the pairs before the rows that name them
     if rows:
         s.execute(insert(PseudoSample), rows)
-    _drop(s, run_id, PseudoSample.fit <= fit - KEEP_FITS)
+    _drop(s, run_id, PseudoSample.fit <= fit - KEEP_SAMPLE_FITS)
     return len(rows)
 
 
 def latest_pseudo_fit(s: Session, run_id: str) -> int | None:
     """The newest fit of the run with a pseudo-label sample stored, or None."""
     return s.exec(select(func.max(PseudoSample.fit)).where(PseudoSample.run_id == run_id)).scalar_one()
+
+
+_TEACHER_WRONG = case((or_(and_(PseudoSample.p_teacher > 0.5, PseudoSample.truth == 0.0),
+                           and_(PseudoSample.p_teacher <= 0.5, PseudoSample.truth == 1.0)), 1), else_=0)  # fmt: skip
+
+
+def pseudo_fits(s: Session, run_id: str) -> list[dict]:
+    """The run's fits whose samples are kept, newest first: ``[{"fit", "env_step", "pairs", "disagree"}]``
+    (``disagree``: pairs whose teacher the simulator contradicts, as ``pseudo_view`` counts them)."""
+    rows = s.exec(select(PseudoSample.fit, func.min(PseudoSample.env_step), func.count(), func.sum(_TEACHER_WRONG))
+                  .where(PseudoSample.run_id == run_id).group_by(PseudoSample.fit)
+                  .order_by(PseudoSample.fit.desc())).all()  # fmt: skip
+    return [{"fit": f, "env_step": step, "pairs": n, "disagree": int(wrong or 0)} for f, step, n, wrong in rows]
 
 
 def _row(sample: PseudoSample, pair: Pair) -> dict:

@@ -3,9 +3,9 @@
 Researchers only (every route, as ``app.web.research``): the per-step reward strips and P of a pair
 (``app.store.beliefs.pair_view``), one page of a run's answers sorted by model–person disagreement or
 ensemble spread (``app.store.review``), excluding one answer (``app.store.users.exclude_label``), the clips of
-an oracle pair on request (``app.store.research_clips``) and the newest pseudo-label sample
-(``app.store.pseudo``). Making a pair gold from a row is ``POST /api/runs/<run_id>/gold`` of the research
-blueprint.
+an oracle pair on request (``app.store.research_clips``) and the pseudo-label sample of the newest or an
+earlier kept fit (``app.store.pseudo``). Making a pair gold from a row is ``POST /api/runs/<run_id>/gold`` of
+the research blueprint.
 """
 
 from __future__ import annotations
@@ -86,11 +86,17 @@ def render_pair(pair_id: str):
 
 @bp.get("/api/review/<run_id>/pseudo")
 def pseudo_labels(run_id: str):
-    """The run's newest pseudo-label sample (``app.store.pseudo.pseudo_view``) with the clips' researcher URLs."""
-    view = pseudo.pseudo_view(db.session(), run_id)
+    """A pseudo-label sample (``app.store.pseudo.pseudo_view``) with the clips' researcher URLs: ``?fit=N`` one of
+    the kept fits (``fits``, newest first; ``keep_fits`` of them are kept), else the newest. A fit not kept: 404."""
+    fit = int_arg("fit", 1, 2**31 - 1, 0) or None
+    sess = db.session()
+    fits = pseudo.pseudo_fits(sess, run_id)
+    if fit is not None and fit not in {f["fit"] for f in fits}:
+        abort(404, f"fit {fit}'s pseudo-label sample is not kept: a run keeps its newest {pseudo.KEEP_SAMPLE_FITS}")
+    view = pseudo.pseudo_view(sess, run_id, fit)
     for row in view["pairs"]:
         _clip_urls(row)
-    return jsonify(view)
+    return jsonify({**view, "fits": fits, "keep_fits": pseudo.KEEP_SAMPLE_FITS})
 
 
 def _clip_urls(view: dict) -> dict:

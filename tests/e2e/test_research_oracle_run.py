@@ -164,6 +164,7 @@ def test_an_oracle_strapper_run_on_the_research_view(oracle_run):
         cards = page.evaluate(CARDS_JS)
         summary = page.inner_text("#pseudo-summary")
         page.evaluate("() => window.scrollTo(0, document.getElementById('pseudo-title').offsetTop - 8)")
+        page.wait_for_timeout(1000)  # clips scrolled into view paint their first frame (else black, on a busy CPU)
         page.screenshot(path=str(SHOTS / "pseudo_labels_1280x800.png"))
         card = page.locator("#pseudo-grid .pseudo-card").first
         card.locator("button", has_text="Play both").click()

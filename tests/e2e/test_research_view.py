@@ -189,3 +189,70 @@ def test_review_strips_follow_the_playhead_and_rows_act(research_server):
     reopened = con.execute("SELECT labels_count FROM pairs WHERE id = ?", (srv["planted"],)).fetchone()
     con.close()
     assert len(gold) == 1 and gold[0][0] in ("left", "right") and excluded == [(1,)] and reopened == (0,)
+
+
+PICKER_JS = """() => ({value: document.getElementById('pseudo-fit').value,
+  options: [...document.getElementById('pseudo-fit').options].map(o => o.value),
+  fit: document.getElementById('pseudo-grid').dataset.fit,
+  cards: [...document.querySelectorAll('#pseudo-grid .pseudo-card')].map(c => c.dataset.pairId),
+  summary: document.getElementById('pseudo-summary').textContent,
+  note: document.getElementById('pseudo-kept').textContent, focused: document.activeElement.id})"""
+
+
+def test_an_earlier_fits_pseudo_labels_are_picked_with_the_keyboard(research_server):
+    """The kept fits' samples (the newest five) are listed by the picker; arrow keys on it show an earlier fit's
+    cards, which stay put while a new fit lands; a fit pruned meanwhile falls back to the newest and says so."""
+    from playwright.sync_api import sync_playwright
+
+    from app.store.pseudo import KEEP_SAMPLE_FITS
+    from tests.app.web.test_review import pseudo_sample
+
+    srv = research_server
+    engine = db.make_engine(f"sqlite:///{srv['db']}")
+    sink = SQLSink(engine, "e2e")
+    for fit in range(1, 8):  # fits 3-7 kept; their pairs stay pending (no render worker here): cards say so
+        sink.write_pseudo_labels(pseudo_sample(n=2, fit=fit))
+    with Session(engine) as s:
+        from app.store.models import PseudoSample
+
+        by_fit = {f: set(s.exec(select(PseudoSample.pair_id).where(PseudoSample.fit == f)).scalars()) for f in range(8)}
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        errors: list[str] = []
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error"
+                and "/pseudo?fit=" not in m.location.get("url", "") else None)  # the pruned fit's 404, expected
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(srv["url"] + "/login?next=/research/review%3Frun%3De2e")
+        page.fill("input[name=username]", "res")
+        page.fill("input[name=password]", srv["password"])
+        page.click("button[type=submit]")
+        page.wait_for_function("() => document.getElementById('pseudo-fit').options.length === 6")
+        newest = page.evaluate(PICKER_JS)
+        assert newest["options"] == ["", "7", "6", "5", "4", "3"] and newest["value"] == "" and newest["fit"] == "7"
+        assert f"5 kept: a run keeps the samples of its newest {KEEP_SAMPLE_FITS} fits" in newest["note"], newest
+        assert set(newest["cards"]) == by_fit[7] and newest["summary"].startswith("Fit 7 (env step"), newest
+        page.get_by_label("Sample of").focus()  # the picker, by its label
+        for _ in range(3):
+            page.keyboard.press("ArrowDown")  # the newest -> 7 -> 6 -> 5
+        page.wait_for_function("() => document.getElementById('pseudo-grid').dataset.fit === '5'")
+        five = page.evaluate(PICKER_JS)
+        assert five["value"] == "5" and five["focused"] == "pseudo-fit" and set(five["cards"]) == by_fit[5], five
+        assert five["summary"].startswith("Fit 5 (an earlier fit; the newest is 7)"), five
+        page.keyboard.press("End")  # the oldest kept
+        page.wait_for_function("() => document.getElementById('pseudo-grid').dataset.fit === '3'")
+        assert set(page.evaluate(PICKER_JS)["cards"]) == by_fit[3]
+        sink.write_pseudo_labels(pseudo_sample(n=2, fit=8))  # a new fit lands: fit 3's sample is pruned
+        page.wait_for_function("() => document.getElementById('pseudo-grid').dataset.fit === '8'", timeout=10_000)
+        back = page.evaluate(PICKER_JS)
+        assert back["value"] == "" and back["options"] == ["", "8", "7", "6", "5", "4"], back
+        assert back["note"].startswith("Fit 3's sample was pruned since; showing the newest."), back
+        page.keyboard.press("ArrowDown")
+        page.keyboard.press("ArrowDown")  # 8 -> 7: stays on 7 though 8 is newer
+        page.wait_for_function("() => document.getElementById('pseudo-grid').dataset.fit === '7'")
+        page.wait_for_timeout(2500)  # a poll later (pending pairs: every 2 s) it is still fit 7
+        seven = page.evaluate(PICKER_JS)
+        browser.close()
+    engine.dispose()
+    assert seven["fit"] == "7" and seven["value"] == "7" and set(seven["cards"]) == by_fit[7], seven
+    assert not errors, errors

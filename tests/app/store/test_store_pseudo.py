@@ -13,7 +13,7 @@ from app.store.engine import transact
 from app.store.gold import ensure_gold, make_gold
 from app.store.models import Pair, PseudoSample, Run
 from app.store.payload import decode_payload, encode_payload
-from app.store.pseudo import KEEP_FITS, PSEUDO, pseudo_view, write_pseudo_labels
+from app.store.pseudo import KEEP_SAMPLE_FITS, PSEUDO, pseudo_fits, pseudo_view, write_pseudo_labels
 from app.store.queries import claim_next
 from app.store.research_clips import request_render
 from app.store.sql_sink import SQLSink
@@ -87,19 +87,36 @@ def test_the_view_puts_the_teachers_wrong_answers_first(engine, run, clock):  # 
 
 def test_the_newest_fits_are_kept_and_a_restart_replaces_newer_ones(engine, run, clock):  # noqa: F811
     sink = SQLSink(engine, run, clock=clock)
-    for fit in (1, 2, 3, 4):
+    for fit in range(1, 8):
         sink.write_pseudo_labels(sample_for(fit, seed=fit))
-    assert KEEP_FITS == 2
+    assert KEEP_SAMPLE_FITS == 5
     with Session(engine) as s:
         fits = sorted(s.exec(select(PseudoSample.fit).distinct()).scalars())
-        assert fits == [3, 4] and s.exec(select(func.count()).select_from(Pair)).scalar_one() == 8  # old pairs gone
-    sink.write_pseudo_labels(sample_for(3, n=2, seed=9))  # a learner resumed from fit 2 fits again
+        assert fits == [3, 4, 5, 6, 7] and s.exec(select(func.count()).select_from(Pair)).scalar_one() == 20  # gone
+    sink.write_pseudo_labels(sample_for(5, n=2, seed=9))  # a learner resumed from fit 4 fits again
     with Session(engine) as s:
-        assert sorted(s.exec(select(PseudoSample.fit)).scalars()) == [3, 3]
-        assert pseudo_view(s, run)["fit"] == 3
-        assert s.exec(select(func.count()).select_from(Pair)).scalar_one() == 2
+        assert sorted(s.exec(select(PseudoSample.fit)).scalars()) == [3] * 4 + [4] * 4 + [5, 5]
+        assert pseudo_view(s, run)["fit"] == 5
+        assert s.exec(select(func.count()).select_from(Pair)).scalar_one() == 10
     with Session(engine) as s:
-        assert pseudo_view(s, run, fit=4)["pairs"] == []
+        assert pseudo_view(s, run, fit=6)["pairs"] == []
+
+
+def test_the_kept_fits_are_listed_newest_first_and_each_can_be_viewed(engine, run, clock):  # noqa: F811
+    sink = SQLSink(engine, run, clock=clock)
+    for fit in range(1, 8):
+        sink.write_pseudo_labels(sample_for(fit, n=4 if fit % 2 else 3, seed=fit))
+    with Session(engine) as s:
+        fits = pseudo_fits(s, run)
+        # fits 3-7 kept; the teacher is wrong on the first pair of each (P 0.97 left, the simulator prefers right)
+        assert fits == [{"fit": f, "env_step": 1000 * f, "pairs": 4 if f % 2 else 3, "disagree": 1}
+                        for f in (7, 6, 5, 4, 3)]  # fmt: skip
+        for f in fits:
+            view = pseudo_view(s, run, f["fit"])
+            assert (view["fit"], view["env_step"], len(view["pairs"]), view["disagree"], view["kept"]) == \
+                (f["fit"], f["env_step"], f["pairs"], f["disagree"], 40 + f["fit"])
+            assert all(r["belief"]["fit"] == f["fit"] for r in view["pairs"])  # that fit's student, not the newest's
+        assert pseudo_fits(s, "nobody") == []
 
 
 def test_an_oracle_pair_is_rendered_when_a_researcher_asks(engine, run, clock):  # noqa: F811

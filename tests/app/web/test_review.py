@@ -214,6 +214,32 @@ def test_pseudo_label_pairs_are_never_offered_to_annotators(client_as, add_pairs
     assert client_as("annotator").get("/api/review/run1/pseudo").status_code == 403
 
 
+def test_a_researcher_picks_an_earlier_fits_pseudo_labels(client_as, add_pairs, engine, send):
+    from app.store.pseudo import KEEP_SAMPLE_FITS
+
+    add_pairs(1)
+    sink = SQLSink(engine, "run1")
+    for fit in range(1, KEEP_SAMPLE_FITS + 3):  # two more fits than are kept: the first two are pruned
+        sink.write_pseudo_labels(pseudo_sample(n=2 if fit == 4 else 3, fit=fit))
+    res = client_as("researcher")
+    newest = res.get("/api/review/run1/pseudo").get_json()
+    kept = list(range(KEEP_SAMPLE_FITS + 2, 2, -1))
+    assert newest["fit"] == kept[0] and newest["keep_fits"] == KEEP_SAMPLE_FITS
+    assert [f["fit"] for f in newest["fits"]] == kept and all(f["disagree"] == 1 for f in newest["fits"])
+    assert next(f for f in newest["fits"] if f["fit"] == 4)["pairs"] == 2
+    older = res.get("/api/review/run1/pseudo?fit=4").get_json()
+    assert older["fit"] == 4 and len(older["pairs"]) == 2 and older["fits"] == newest["fits"]
+    assert not {r["pair_id"] for r in older["pairs"]} & {r["pair_id"] for r in newest["pairs"]}
+    assert all(r["belief"]["fit"] == 4 for r in older["pairs"])
+    pruned = res.get("/api/review/run1/pseudo?fit=1")
+    assert pruned.status_code == 404 and f"newest {KEEP_SAMPLE_FITS}" in pruned.get_json()["error"]
+    for bad in ("0", "x", "-1", "99999999999"):
+        assert res.get(f"/api/review/run1/pseudo?fit={bad}").status_code == 400
+    assert client_as("annotator").get("/api/review/run1/pseudo?fit=4").status_code == 403
+    empty = res.get("/api/review/nobody/pseudo").get_json()
+    assert empty["fit"] is None and empty["fits"] == [] and empty["pairs"] == []
+
+
 def test_an_oracle_pair_is_rendered_on_a_researchers_request(client_as, add_pairs, engine, send):
     (pid,) = add_pairs(1)
     with Session(engine) as s:  # as the oracle teacher writes its pairs: never rendered, nobody's to label
