@@ -7,6 +7,7 @@ import sys
 
 import click
 
+from app.bench.pseudo_render import pseudo_render_command
 from app.bench.render import render_command
 from app.bench.research_view import review_command, strips_command
 from app.cli.bench_reward import _check_ray, reward_command
@@ -110,6 +111,7 @@ def loop_command(env, method, steps, budget, seeds, out, preset_name, overrides,
 
 
 bench_group.add_command(render_command)
+bench_group.add_command(pseudo_render_command)
 bench_group.add_command(review_command)
 bench_group.add_command(strips_command)
 bench_group.add_command(reward_command)
