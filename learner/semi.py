@@ -80,7 +80,7 @@ def _pseudo_label_method(crop: bool) -> Method:
                 ret = (r * center).sum(-1)  # (E, U, 2)
                 p = torch.sigmoid(ret[..., 0] - ret[..., 1])  # (E, U)
                 target, keep = pseudo_targets(p, cfg.semi_threshold)
-            su.record(idx, target, keep)
+            su.record(idx, target, keep, p)
             if crop:
                 r = r * crop_mask(*crop_params(p.shape, su.seg_len, cfg, rng, data.margin), su.seg_len, model.device)
             else:
@@ -91,7 +91,7 @@ def _pseudo_label_method(crop: bool) -> Method:
 
         weights = crop_weights(data, cfg, rng, model.device) if crop else None
         metrics = fit(model, data, rng, crop=weights, extra_loss=extra if su else None)
-        return {**metrics, **su.report(core_confidences(model, data, cfg))}
+        return {**metrics, **su.report(core_confidences(model, data, cfg)), **_kept(su)}
 
     return run
 
@@ -130,13 +130,20 @@ def fixmatch(model, data, cfg, rng) -> dict:
         with torch.no_grad():
             p = torch.sigmoid(model.pair_logits(weak, center))  # (E, U)
             target, keep = pseudo_targets(p, cfg.semi_threshold)
-        su.record(idx, target, keep)
+        su.record(idx, target, keep, p)
         strong, m = augment(seg, model.obs_dim, cfg, rng, data.margin)
         loss = bt_loss(model.pair_logits(strong, m), target, reduction="none")  # (E, U)
         return cfg.semi_lambda * (loss * keep).mean(1).sum()
 
     metrics = fit(model, data, rng, extra_loss=extra if su else None)
-    return {**metrics, **su.report(core_confidences(model, data, cfg))}
+    return {**metrics, **su.report(core_confidences(model, data, cfg)), **_kept(su)}
+
+
+def _kept(su) -> dict:
+    """``pseudo_kept`` of an online pseudo-labeling fit: every pair kept at least once, with the P (one member's,
+    at τ or beyond) that last kept it, as one "round" (what a watching sink samples, ``learner.watch``)."""
+    rows, p = su.kept_pairs()
+    return {"pseudo_kept": self_training.KeptPseudoLabels(rows, p, 1, len(su))} if len(rows) else {}
 
 
 METHODS["ns"] = self_training.ns
@@ -163,8 +170,9 @@ def train_reward(
     per fit (None: PEBBLE's early stop). Returns ``fit``'s metrics plus ``pseudo_labels`` (distinct
     unlabeled pairs kept at τ: for pl/surf/fixmatch at least once during the fit, for ns/strapper(-paper)
     in the last round), ``pseudo_label_accuracy`` (against the oracle), ``pseudo_label_candidates``,
-    ``confidence_hist`` / ``confidence_bins`` and, for ns and strapper(-paper), ``teacher_fit``, per-round
-    ``iterations`` and ``pseudo_kept`` (the last round's kept pairs: ``self_training.KeptPseudoLabels``).
+    ``confidence_hist`` / ``confidence_bins``, ``pseudo_kept`` (``self_training.KeptPseudoLabels``: for ns and
+    strapper(-paper) the last round's kept pairs, for pl/surf/fixmatch those kept at least once) and, for ns
+    and strapper(-paper), ``teacher_fit`` and per-round ``iterations``.
     ``on_update`` is called after every minibatch update (learning curves); ``fresh_teacher``: ns and
     strapper(-paper) fit their teacher from fresh weights (``LoopConfig.fresh_teacher``).
     """

@@ -38,6 +38,7 @@ class UnlabeledSet:
         self.perm, self.pos = self._shuffle(), 0
         self.kept = np.zeros(len(useg), bool)  # got a pseudo-label the method trained on, at least once
         self.label = np.full(len(useg), np.nan, np.float32)  # the last such hard label
+        self.p = np.full(len(useg), np.nan, np.float32)  # the P[left ≻ right] that last kept it (a watching sink's)
 
     def __len__(self) -> int:
         return len(self.useg)
@@ -56,12 +57,19 @@ class UnlabeledSet:
         idx = self.perm[:, self.pos - self.b : self.pos]  # (E, U)
         return idx, self.useg[idx]
 
-    def record(self, idx: np.ndarray, target: Tensor, keep: Tensor) -> None:
-        """Online pseudo-labels of a minibatch: ``target`` and 0/1 ``keep`` ``(E, U)`` for pairs ``idx``."""
+    def record(self, idx: np.ndarray, target: Tensor, keep: Tensor, p: Tensor) -> None:
+        """Online pseudo-labels of a minibatch: ``target``, 0/1 ``keep`` and the member's ``p`` ``(E, U)`` for
+        pairs ``idx``."""
         k = keep.detach().cpu().numpy() > 0
         rows = idx[k]
         self.kept[rows] = True
         self.label[rows] = target.detach().cpu().numpy()[k] > 0.5
+        self.p[rows] = p.detach().cpu().numpy()[k]
+
+    def kept_pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rows kept at least once and the P that last kept each: what a watching sink samples."""
+        rows = np.flatnonzero(self.kept)
+        return rows.astype(np.int64), self.p[rows].astype(np.float32)
 
     def assign(self, kept: np.ndarray, p: np.ndarray) -> None:
         """A teacher's round: pairs ``kept`` (indices) labeled ``p`` (their P[left ≻ right])."""
@@ -69,6 +77,8 @@ class UnlabeledSet:
         self.kept[kept] = True
         self.label[:] = np.nan
         self.label[kept] = p > 0.5
+        self.p[:] = np.nan
+        self.p[kept] = p
 
     def report(self, conf: np.ndarray, counted: bool = True) -> dict[str, Any]:
         """``pseudo_labels`` (distinct pairs kept), their ``pseudo_label_accuracy`` against the oracle

@@ -1,7 +1,8 @@
 """What the loop tells a sink that watches its fits (the research view), after every fit.
 
-``report_fit`` hands over the model's beliefs about the asked pairs (``learner.beliefs``) and, after a
-self-training fit, a sample of the pseudo-labels its last round kept (``pseudo_label_sample``): the pairs
+``report_fit`` hands over the model's beliefs about the asked pairs (``learner.beliefs``) and, after a fit
+that pseudo-labels, a sample of the pseudo-labels it kept (``pseudo_label_sample``; self-training: its last
+round's; pl, surf, fixmatch: those kept at least once, each with the P that last kept it): the pairs
 with the physics states that render them, the teacher's soft label and confidence, the fitted model's P and
 strips, and the simulator's own preference from true rewards. Each is computed only for a sink with the
 method. The sample is drawn from a generator of its own (seed, fit), never the loop's, and the model is

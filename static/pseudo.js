@@ -81,7 +81,7 @@ function card(row, onOpen) {
 }
 
 function summary(view) {
-  if (!view.fit) return "No pseudo-labels yet: they come after the first fit of a self-training method (ns, strapper).";
+  if (!view.fit) return "No pseudo-labels yet: they come after the first fit of a method that pseudo-labels (pl, surf, fixmatch, ns, strapper).";
   const n = view.pairs.length;
   const newest = view.fits.length ? view.fits[0].fit : view.fit;
   return `Fit ${view.fit}${view.fit === newest ? "" : ` (an earlier fit; the newest is ${newest})`}`

@@ -66,6 +66,22 @@ def test_the_sink_says_how_many_and_methods_without_rounds_hand_over_none():
     assert pebble.samples == [] and len([r for r in pebble.records if r["event"] == "feedback"]) == 2
 
 
+@pytest.mark.parametrize("method", ["surf", "pl", "fixmatch"])
+def test_online_pseudo_labeling_hands_over_the_pairs_it_kept_with_the_p_that_kept_them(method):
+    sink = PseudoListSink()
+    learner = Learner(tiny(*STRAPPER, f"method={method}", "steps=400"), sink=sink)
+    learner.run()
+    fits = [r for r in sink.records if r["event"] == "feedback"]
+    assert len(fits) == 2 and len(sink.samples) == sum(r["pseudo_labels"] > 0 for r in fits) > 0
+    for s in sink.samples:
+        rec = next(r for r in fits if r["env_step"] == s.env_step)
+        assert s.kept == rec["pseudo_labels"] and s.candidates == rec["pseudo_label_candidates"] and s.round == 1
+        assert len(s.p_teacher) == min(SAMPLE, s.kept)
+        assert ((s.p_teacher >= 0.6) | (s.p_teacher <= 0.4)).all()  # each was kept: P at τ or beyond
+        np.testing.assert_array_equal(s.truth, pair_truth(s.pairs))
+        assert s.pairs.left.obs.shape[1] == 10  # the judged window, as for strapper's
+
+
 def test_a_fit_in_the_background_hands_over_its_sample_when_it_is_applied():
     sink = PseudoListSink()
     learner = Learner(tiny(*STRAPPER, "steps=400", "fit_in_background=true"), sink=sink)
@@ -78,7 +94,7 @@ def test_a_fit_in_the_background_hands_over_its_sample_when_it_is_applied():
     np.testing.assert_allclose(sink.samples[-1].p_student, p, atol=1e-6)
 
 
-@pytest.mark.parametrize("method", ["strapper", "ns"])
+@pytest.mark.parametrize("method", ["strapper", "ns", "surf"])
 def test_a_watching_sink_changes_nothing_in_the_run(method):
     runs = []
     for sink in (ListSink(), BeliefListSink(), PseudoListSink()):
