@@ -6,8 +6,6 @@ Nothing connects at import time; ``create_app`` calls ``init_app``. The engine h
 
 from __future__ import annotations
 
-import random
-import time
 from collections.abc import Callable
 from typing import TypeVar
 
@@ -17,7 +15,15 @@ from sqlalchemy.exc import DBAPIError
 from sqlmodel import Session
 
 # make_engine / transact re-exported: code holding ``db`` (views, CLI, tests) reaches them as ``db.x``.
-from app.store.engine import LOCK_RETRIES, WRITE_OPTION, is_locked, make_engine, transact  # noqa: F401
+from app.store.engine import (  # noqa: F401
+    LATER_WRITE_OPTION,
+    LOCK_RETRIES,
+    WRITE_OPTION,
+    is_locked,
+    make_engine,
+    start_write,
+    transact,
+)
 from app.store.migrations import migrate
 
 T = TypeVar("T")
@@ -44,30 +50,29 @@ def session() -> Session:
 
 
 def writes(view: Callable[..., T]) -> Callable[..., T]:
-    """Mark a view whose one ``write`` should share the request's transaction: the login guard then opens
-    the request's session as that write (``begin_write``), so its account read and the view's write cost
-    one connection and one transaction, not two (the label path's hot views)."""
+    """Mark a view whose one ``write`` should share the request's connection: the login guard then opens
+    the request's session for that write (``begin_write``), so its account read and the view's write
+    cost one connection and one ``BEGIN``, not two (the label path's hot views)."""
     view.preflab_writes = True  # type: ignore[attr-defined]
     return view
 
 
 def begin_write() -> None:
-    """Open the request's session as a write transaction now (``BEGIN IMMEDIATE`` on SQLite), for the
-    next ``write`` to run in and commit; retried like ``transact`` when SQLite stays locked."""
+    """Open the request's session for the next ``write`` to run in and commit. On SQLite the write's
+    ``BEGIN IMMEDIATE`` waits for that ``write``: what the request reads before it (the account) runs as
+    single statements outside the write lock, which one process's writers take in turn (issue 28:
+    holding it across the login guard made the lock, not the CPU, bound a process at ~100 labels/s)."""
     if "db_session" in g:
         return
-    for attempt in range(LOCK_RETRIES):
+    for attempt in range(2):
         s = Session(engine(), expire_on_commit=False)
         try:
-            s.connection(execution_options={WRITE_OPTION: True})
+            s.connection(execution_options={LATER_WRITE_OPTION: True})
         except DBAPIError as exc:
             s.close()
             if exc.connection_invalidated and attempt == 0:
                 continue
-            if not is_locked(exc) or attempt == LOCK_RETRIES - 1:
-                raise
-            time.sleep(0.05 * (2**attempt) * (1 + random.random()))
-            continue
+            raise
         g.db_session, g.db_write_open = s, True
         return
 
@@ -78,6 +83,7 @@ def write(fn: Callable[..., T], *args, **kwargs) -> T:
     if g.pop("db_write_open", False):
         s = g.db_session
         try:
+            start_write(s.connection())
             out = fn(s, *args, **kwargs)
             s.commit()
             return out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import random
+import sqlite3
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -20,10 +21,15 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.pool import StaticPool
 from sqlmodel import Session, create_engine
 
+from app.store.write_lock import WriteLock, connection_class
+
 T = TypeVar("T")
 
 
 WRITE_OPTION = "preflab_write"
+#: A connection whose write starts later (``start_write``): on SQLite nothing is begun until then, so what
+#: it reads first runs as single statements outside the write lock (the login guard's account read).
+LATER_WRITE_OPTION = "preflab_write_later"
 LOCK_RETRIES = 4
 POOL_SIZE = 20  # connections kept open per process on a server database (as many again in a burst)
 
@@ -37,7 +43,9 @@ def make_engine(url: str, busy_ms: int = 20_000) -> Engine:
         # 8 threads: a pool of 5 would open and close server connections all the time (a backend
         # process each: that churn, not the queries, was what saturated 2 cores at ~70 labels/s).
         return create_engine(url, pool_size=POOL_SIZE, max_overflow=POOL_SIZE)
-    kwargs: dict = {"connect_args": {"check_same_thread": False, "timeout": busy_ms / 1000}}
+    # One writer lock per engine: its threads queue for BEGIN IMMEDIATE in order (app.store.write_lock).
+    factory = connection_class(WriteLock(busy_ms / 1000))
+    kwargs: dict = {"connect_args": {"check_same_thread": False, "timeout": busy_ms / 1000, "factory": factory}}
     if url in ("sqlite://", "sqlite:///:memory:"):
         kwargs["poolclass"] = StaticPool
     engine = create_engine(url, **kwargs)
@@ -56,10 +64,31 @@ def make_engine(url: str, busy_ms: int = 20_000) -> Engine:
 
     @event.listens_for(engine, "begin")
     def _on_begin(conn):  # noqa: ANN001
-        immediate = conn.get_execution_options().get(WRITE_OPTION, False)
-        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+        options = conn.get_execution_options()
+        if options.get(WRITE_OPTION, False):
+            start_write(conn)
+        elif not options.get(LATER_WRITE_OPTION, False):
+            conn.exec_driver_sql("BEGIN")
 
     return engine
+
+
+def start_write(conn) -> None:  # noqa: ANN001 - a SQLAlchemy Connection
+    """``BEGIN IMMEDIATE`` on a SQLite connection, once this process's other writers are done (the
+    engine's writer lock, ``app.store.write_lock``); nothing on another database. Waiting past the busy
+    timeout fails as SQLite's own "database is locked" does, for the retries of ``transact``."""
+    if conn.dialect.name != "sqlite":
+        return
+    dbapi_conn = conn.connection.dbapi_connection
+    try:
+        dbapi_conn.take_write_lock()
+    except sqlite3.OperationalError as exc:
+        raise OperationalError("BEGIN IMMEDIATE", None, exc) from None
+    try:
+        conn.exec_driver_sql("BEGIN IMMEDIATE")
+    except BaseException:
+        dbapi_conn.give_back_write_lock()
+        raise
 
 
 def private_file(path: str) -> None:

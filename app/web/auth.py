@@ -93,7 +93,7 @@ def guard() -> object | None:
     methods."""
     view = current_app.view_functions.get(request.endpoint or "")
     if getattr(view, "preflab_writes", False) and session.get("uid") is not None:
-        db.begin_write()  # the account read below and the view's write: one transaction
+        db.begin_write()  # the account read below and the view's write: one connection
     user = current_user()
     wants_page = request.method == "GET" and not request.path.startswith(("/api/", "/media/", "/export"))
     if request.endpoint not in ALLOW_ANONYMOUS and user is None:
