@@ -122,14 +122,7 @@ def next_pair(
 ) -> tuple[Handout | None, RunView | None]:
     """Reserve (or hand out, for gold) the next pair for ``annotator_id`` and return it with its run;
     ``(None, None)`` when there is none for me. Gold answers younger than ``undo_s`` do not count toward
-    qualification yet (``gold.qualification``).
-
-    On PostgreSQL this transaction commits without waiting for its WAL to reach the disk: it writes a
-    reservation (or a gold serve), which a database crash may lose and the queue then hands out again
-    (RELIABILITY 11); the label's own commit still waits (RELIABILITY 13). SQLite's WAL at
-    ``synchronous=NORMAL`` already commits so. The wait was one disk flush per ``next`` (issue 28)."""
-    if session.get_bind().dialect.name == "postgresql":
-        session.connection().exec_driver_sql("SET LOCAL synchronous_commit = off")
+    qualification yet (``gold.qualification``)."""
     works, me = _runs_with_work(session, annotator_id, now, exclude)
     runs = {work.run.id: work.run for work in works}  # held here: the session keeps loaded rows weakly
     pair = _next(session, annotator_id, now, lease_s, exclude, seed, undo_s, works, me)
