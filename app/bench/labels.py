@@ -109,7 +109,8 @@ def _served(inst: Path, url: str, workers: int, threads: int):
 
 
 def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold: bool = False,
-        db_url: str | None = None, workers: int = 1, client_procs: int = 1, threads: int = 8) -> dict:  # fmt: skip
+        db_url: str | None = None, workers: int = 1, client_procs: int = 1, threads: int = 8,
+        keep_alive: bool = False) -> dict:  # fmt: skip
     """Run the load check and return (and write) its summary (``pace`` > 0: one label per ``pace`` s each;
     ``gold``: with qualification and gold pairs, see ``_seed``; ``db_url`` or ``workers`` > 1: the server
     in its own process on that database, ``pg`` a throwaway PostgreSQL)."""
@@ -128,12 +129,14 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold:
         else:
             app = create_app(Settings(instance_path=inst, secret_key="load"))
             engine = app.extensions["preflab.engine"]
-        _seed(engine, 200_000 if seconds > 30 and not pace and not separate else 50_000, gold)
+        # a saturating run labels ~100-200 pairs/s: enough for any run, few for a seconds-long smoke run
+        big = 200_000 if seconds > 30 and not pace and not separate else 50_000
+        _seed(engine, big if seconds >= 10 else 5_000, gold)
         passwords = {f"a{i}": db.transact(engine, create_user, f"a{i}", "annotator") for i in range(annotators)}
         server = _served(inst, db_url, workers, threads) if separate else _in_process(app, threads)
         with server as (base, pid):
             watch = {"web": lambda: processes(parent=pid), "postgres": lambda: processes("postgres")}
-            out = drive(base, passwords, seconds, pace, client_procs, watch)
+            out = drive(base, passwords, seconds, pace, client_procs, watch, keep_alive)
         with Session(engine) as s:
             rows = s.exec(select(func.count()).select_from(Label)).scalar_one()
             doubled = s.exec(  # gold pairs are answered by everyone: only ordinary pairs can be doubled
@@ -160,6 +163,7 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold:
         "server": f"preflab serve --role web --workers {workers}" if separate else "waitress in the benchmark process",
         "web_processes": workers,
         "client_processes": client_procs,
+        "client_connections": "one persistent per annotator" if keep_alive else "one per request",
         "labels_201": out["codes"].count(201),
         "labels_per_s": round(out["codes"].count(201) / seconds, 1),
         "label_rows": rows,
@@ -179,6 +183,7 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold:
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     name = (f"labels_paced_{pace:g}s" if pace else "labels_load") + ("_gold" if gold else "")
+    name += "_keepalive" if keep_alive else ""
     if separate:
         name += f"_{dialect}_w{workers}"
     (out_dir / f"{name}.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -197,8 +202,10 @@ if __name__ == "__main__":
     ap.add_argument("--workers", type=int, default=1, help="web processes (gunicorn for more than 1)")
     ap.add_argument("--client-procs", type=int, default=2, help="processes the simulated annotators run in")
     ap.add_argument("--threads", type=int, default=8, help="server threads per web process")
+    ap.add_argument("--keep-alive", action="store_true", help="one persistent connection per annotator, as a "
+                    "browser keeps (default: a new connection per request)")  # fmt: skip
     args = ap.parse_args()
     if args.pace < 0 or args.annotators < 1 or args.seconds <= 0 or args.workers < 1 or args.client_procs < 1:
         ap.error("--pace must be >= 0, --annotators, --workers, --client-procs >= 1, --seconds > 0")
     print(json.dumps(run(args.annotators, args.seconds, args.out, args.pace, args.gold, args.db, args.workers,
-                         args.client_procs, args.threads), indent=2))  # fmt: skip
+                         args.client_procs, args.threads, args.keep_alive), indent=2))  # fmt: skip

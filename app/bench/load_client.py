@@ -1,13 +1,17 @@
 """Simulated annotators for the label API benchmark: each logs in, then loops next pair → label.
 
 ``drive`` spreads them over several client processes (threads within each), so that at 200
-annotators the client's own GIL is not what the latencies measure. Everyone logs in first; the
+annotators the client's own GIL is not what the latencies measure. By default every request opens and
+closes its own TCP connection (urllib); ``keep_alive`` gives each annotator one persistent connection, as a
+browser tab keeps one. Everyone logs in first; the
 timed part starts together for all of them.
 """
 
 from __future__ import annotations
 
+import http.client
 import http.cookiejar
+import io
 import json
 import multiprocessing as mp
 import os
@@ -15,19 +19,70 @@ import re
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Callable
 
 
-def login(base: str, name: str, password: str):
-    """A cookie-keeping opener logged in as ``name``, and the page's CSRF token for the API."""
-    opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(http.cookiejar.CookieJar()))
+def login(base: str, name: str, password: str, keep_alive: bool = False):
+    """A cookie-keeping opener logged in as ``name`` (``keep_alive``: on one persistent connection,
+    ``KeepAlive``; else urllib's, a connection per request), and the page's CSRF token for the API."""
+    jar = http.cookiejar.CookieJar()
+    opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(jar))
     page = opener.open(base + "/login").read().decode()
     token = re.search(r'name="csrf_token" value="([^"]+)"', page).group(1)
     form = f"username={name}&password={password}&csrf_token={token}".encode()
     opener.open(urllib.request.Request(base + "/login", data=form))
     page = opener.open(base + "/").read().decode()
-    return opener, re.search(r'name="csrf-token" content="([^"]+)"', page).group(1)
+    token = re.search(r'name="csrf-token" content="([^"]+)"', page).group(1)
+    return (KeepAlive(base, jar) if keep_alive else opener), token
+
+
+class _Body(io.BytesIO):
+    """A read response: its status and its whole body (a persistent connection must be drained)."""
+
+    def __init__(self, status: int, body: bytes):
+        super().__init__(body)
+        self.status = status
+
+
+class KeepAlive:
+    """One persistent HTTP/1.1 connection with the login's cookies, as a browser tab holds: the same ``open``
+    as the urllib opener for the calls ``annotate`` makes, without a TCP connect and close per request."""
+
+    def __init__(self, base: str, jar: http.cookiejar.CookieJar):
+        parts = urllib.parse.urlsplit(base)
+        self.host, self.port = parts.hostname, parts.port
+        self.cookies = {c.name: c.value for c in jar}
+        self.conn: http.client.HTTPConnection | None = None
+
+    def open(self, req: str | urllib.request.Request) -> _Body:
+        """Send ``req`` (a URL, or a Request with method, body and headers); the response read whole."""
+        if isinstance(req, str):
+            req = urllib.request.Request(req)
+        url = urllib.parse.urlsplit(req.full_url)
+        path = url.path + (f"?{url.query}" if url.query else "")
+        headers = {**dict(req.header_items()), "Cookie": "; ".join(f"{k}={v}" for k, v in self.cookies.items())}
+        for attempt in range(2):  # the server may close an idle connection: one reconnect
+            if self.conn is None:
+                self.conn = http.client.HTTPConnection(self.host, self.port, timeout=600)
+            try:
+                self.conn.request(req.get_method(), path, body=req.data, headers=headers)
+                resp = self.conn.getresponse()
+                body = resp.read()
+                break
+            except (http.client.HTTPException, ConnectionError):
+                self.conn.close()
+                self.conn = None
+                if attempt:
+                    raise
+        for cookie in resp.headers.get_all("Set-Cookie") or []:
+            name, _, value = cookie.split(";", 1)[0].partition("=")
+            self.cookies[name.strip()] = value.strip()
+        if resp.getheader("Connection", "").lower() == "close":
+            self.conn.close()
+            self.conn = None
+        return _Body(resp.status, body)
 
 
 def annotate(base: str, opener, token: str, start: float, seconds: float, pace: float, offset: float,
@@ -64,10 +119,10 @@ def annotate(base: str, opener, token: str, start: float, seconds: float, pace: 
 
 
 def run_group(base: str, people: list[tuple[str, str, float]], seconds: float, pace: float, barrier,
-              results) -> None:  # fmt: skip
+              results, keep_alive: bool = False) -> None:  # fmt: skip
     """One client process: log ``people`` (name, password, start offset) in, wait for every other
     process at ``barrier``, label, put the latencies and status codes on ``results``."""
-    sessions = [login(base, name, password) for name, password, _ in people]
+    sessions = [login(base, name, password, keep_alive) for name, password, _ in people]
     barrier.wait()
     start = time.time() + 0.2
     out: dict[str, list] = {"next": [], "label": [], "codes": []}
@@ -117,7 +172,7 @@ def processes(name: str | None = None, parent: int | None = None) -> set[int]:
 
 
 def drive(base: str, passwords: dict[str, str], seconds: float, pace: float = 0.0, procs: int = 1,
-          watch: dict[str, Callable[[], set[int]]] | None = None) -> dict:  # fmt: skip
+          watch: dict[str, Callable[[], set[int]]] | None = None, keep_alive: bool = False) -> dict:  # fmt: skip
     """Every annotator against ``base`` for ``seconds``, in ``procs`` client processes; their merged
     latencies (s) and label status codes. Paced starts are spread evenly over the first ``pace`` s.
     ``watch``: named pid lookups (run when the timed part starts: web workers and database backends
@@ -126,7 +181,8 @@ def drive(base: str, passwords: dict[str, str], seconds: float, pace: float = 0.
     procs = max(1, min(procs, len(people)))
     ctx = mp.get_context("spawn")
     barrier, results = ctx.Barrier(procs + 1), ctx.Queue()
-    workers = [ctx.Process(target=run_group, args=(base, people[i::procs], seconds, pace, barrier, results))
+    workers = [ctx.Process(target=run_group, args=(base, people[i::procs], seconds, pace, barrier, results,
+                                                   keep_alive))
                for i in range(procs)]  # fmt: skip
     for w in workers:
         w.start()
