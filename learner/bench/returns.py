@@ -69,10 +69,10 @@ def _paper_study(env: str) -> Study:
     return Study(env, loop.steps, loop.budget, RETURN_ARMS, tuple(range(5)), preset="paper")
 
 
-#: The CPU study's horizon per env, from its calibration (docs/benchmarks.md): the first multiple of 10k after
+#: The CPU study's horizon per env, from its calibration (docs/benchmarks.md): 10k past the evaluation from which
 #: SAC on the true reward had learned the task in both calibration seeds (button-press: success at every
-#: evaluation from 40k on). walker_walk's joins when its calibration has run.
-CPU_HORIZON = {"button-press": 50_000}
+#: evaluation from 40k on; walker_walk: the return level, 804 / 938, from 80k on).
+CPU_HORIZON = {"button-press": 50_000, "walker_walk": 90_000}
 #: One label budget per env, the paper's smallest for its family (Table hyper: 100/10 DMC, 400/10 Meta-World).
 CPU_BUDGET = {"button-press": (400, 10), "walker_walk": (100, 10)}
 SEEDS = tuple(range(5))

@@ -99,3 +99,6 @@ def test_the_cpu_study_shrinks_the_papers_schedule_to_its_horizon():
     assert study.seeds == (0, 1, 2, 3, 4)
     loop = arm_config(study, study.arms[1], 3, threads=1).loop
     assert (loop.steps, loop.budget, loop.feedback_every, loop.seed) == (50_000, 400, 250, 3)
+    walker = arm_config(STUDIES["cpu-walker_walk"], study.arms[4], 0, threads=1).loop
+    assert (walker.steps, walker.budget, walker.feedback_every, walker.unsup_steps, walker.eval_every) == (
+        90_000, 100, 3600, 1800, 4500)
