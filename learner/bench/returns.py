@@ -173,6 +173,8 @@ def _study_worker(cfg: RunConfig, run_dir: str, deadline: float | None, slice_st
     from learner.metrics import JsonlSink
 
     folder = Path(run_dir)
+    if deadline is not None and time.time() > deadline and latest_checkpoint(folder / "checkpoints") is None:
+        return {"unfinished": 0}  # the slice ended before this run's turn: nothing made, nothing to resume
     folder.mkdir(parents=True, exist_ok=True)
     part, spent_file = folder / "metrics.jsonl", folder / "wall_s.json"
     resumed = latest_checkpoint(folder / "checkpoints") is not None

@@ -102,3 +102,13 @@ def test_the_cpu_study_shrinks_the_papers_schedule_to_its_horizon():
     walker = arm_config(STUDIES["cpu-walker_walk"], study.arms[4], 0, threads=1).loop
     assert (walker.steps, walker.budget, walker.feedback_every, walker.unsup_steps, walker.eval_every) == (
         90_000, 100, 3600, 1800, 4500)
+
+
+def test_a_run_whose_turn_comes_after_the_slice_ends_leaves_nothing(tmp_path):
+    import time
+
+    from learner.bench.returns import _study_worker
+
+    cfg = arm_config(STUDY, STUDY.arms[0], 0, 1)
+    assert _study_worker(cfg, str(tmp_path / "late"), time.time() - 1) == {"unfinished": 0}
+    assert not (tmp_path / "late").exists()  # no empty folder, no step-0 checkpoint to commit
