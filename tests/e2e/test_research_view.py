@@ -113,6 +113,14 @@ CURSORS_JS = """() => {
 }"""
 
 
+def _log_in_to_review(page, srv) -> None:
+    """Log the researcher in through the form, landing on the review of run e2e."""
+    page.goto(srv["url"] + "/login?next=/research/review%3Frun%3De2e")
+    page.fill("input[name=username]", "res")
+    page.fill("input[name=password]", srv["password"])
+    page.click("button[type=submit]")
+
+
 def test_review_strips_follow_the_playhead_and_rows_act(research_server):
     from playwright.sync_api import sync_playwright
 
@@ -123,10 +131,7 @@ def test_review_strips_follow_the_playhead_and_rows_act(research_server):
         errors: list[str] = []
         page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
         page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(srv["url"] + "/login?next=/research/review%3Frun%3De2e")
-        page.fill("input[name=username]", "res")
-        page.fill("input[name=password]", srv["password"])
-        page.click("button[type=submit]")
+        _log_in_to_review(page, srv)
         page.wait_for_function("() => document.querySelectorAll('#review-table tbody tr').length === 4")
         first = page.locator("#review-table tbody tr").first
         assert first.get_attribute("data-pair-id") == srv["planted"]  # the wrong answer comes first
@@ -223,10 +228,7 @@ def test_an_earlier_fits_pseudo_labels_are_picked_with_the_keyboard(research_ser
         page.on("console", lambda m: errors.append(m.text) if m.type == "error"
                 and "/pseudo?fit=" not in m.location.get("url", "") else None)  # the pruned fit's 404, expected
         page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(srv["url"] + "/login?next=/research/review%3Frun%3De2e")
-        page.fill("input[name=username]", "res")
-        page.fill("input[name=password]", srv["password"])
-        page.click("button[type=submit]")
+        _log_in_to_review(page, srv)
         page.wait_for_function("() => document.getElementById('pseudo-fit').options.length === 6")
         newest = page.evaluate(PICKER_JS)
         assert newest["options"] == ["", "7", "6", "5", "4", "3"] and newest["value"] == "" and newest["fit"] == "7"
