@@ -6,9 +6,10 @@ with p50/p95 latency of both calls and whether any label was lost (201 without a
 Saturating by default (each annotator asks again at once); ``--pace S`` has each one answer every S
 seconds (starts spread over the first S), the load of real people.
 
-``--db URL`` (any SQLAlchemy URL; ``--db pg`` starts a throwaway PostgreSQL, ``app.bench.pg``) and
-``--workers N`` run the server as its own process, ``preflab serve --role web --workers N`` (gunicorn
-for N > 1), with the annotators in ``--client-procs`` processes (``app.bench.load_client``): the
+``--db URL`` (any SQLAlchemy URL; ``--db pg`` starts a throwaway PostgreSQL, ``app.bench.pg``),
+``--workers N`` or ``--server gunicorn|waitress`` run the server as its own process, ``preflab serve
+--role web --workers N --server S`` (what ``preflab serve`` runs; on the temp SQLite file unless
+``--db``), with the annotators in ``--client-procs`` processes (``app.bench.load_client``): the
 multi-host setup of docs/deploy.md on one machine.
 """
 
@@ -96,12 +97,13 @@ def _in_process(app, threads: int):
 
 
 @contextmanager
-def _served(inst: Path, url: str, workers: int, threads: int):
-    """``preflab serve --role web --workers N`` in its own process, on ``url``; yields its URL and pid."""
+def _served(inst: Path, url: str, workers: int, threads: int, server: str):
+    """``preflab serve --role web --workers N --server S`` in its own process, on ``url``; yields its URL
+    and pid (its web processes are its descendants)."""
     from app.bench.serve import ServeProcess
 
     proc = ServeProcess(inst, ["--role", "web", "--db", url, "--workers", str(workers), "--threads", str(threads),
-                               "--media", str(inst / "media")]).start()  # fmt: skip
+                               "--server", server, "--media", str(inst / "media")]).start()  # fmt: skip
     try:
         yield proc.url.rstrip("/"), proc.proc.pid
     finally:
@@ -110,12 +112,13 @@ def _served(inst: Path, url: str, workers: int, threads: int):
 
 def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold: bool = False,
         db_url: str | None = None, workers: int = 1, client_procs: int = 1, threads: int = 8,
-        keep_alive: bool = False) -> dict:  # fmt: skip
+        keep_alive: bool = False, server: str | None = None) -> dict:  # fmt: skip
     """Run the load check and return (and write) its summary (``pace`` > 0: one label per ``pace`` s each;
-    ``gold``: with qualification and gold pairs, see ``_seed``; ``db_url`` or ``workers`` > 1: the server
-    in its own process on that database, ``pg`` a throwaway PostgreSQL)."""
+    ``gold``: with qualification and gold pairs, see ``_seed``; ``db_url``, ``workers`` > 1 or ``server``:
+    ``preflab serve`` in its own process on that database, ``pg`` a throwaway PostgreSQL)."""
     inst = Path(tempfile.mkdtemp(prefix="preflab-load-"))
-    separate = db_url is not None or workers > 1
+    separate = db_url is not None or workers > 1 or server is not None
+    server = server or "gunicorn"
     with ExitStack() as stack:
         if db_url == "pg":
             from app.bench.pg import temporary_postgres
@@ -133,8 +136,8 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold:
         big = 200_000 if seconds > 30 and not pace and not separate else 50_000
         _seed(engine, big if seconds >= 10 else 5_000, gold)
         passwords = {f"a{i}": db.transact(engine, create_user, f"a{i}", "annotator") for i in range(annotators)}
-        server = _served(inst, db_url, workers, threads) if separate else _in_process(app, threads)
-        with server as (base, pid):
+        serving = _served(inst, db_url, workers, threads, server) if separate else _in_process(app, threads)
+        with serving as (base, pid):
             watch = {"web": lambda: processes(parent=pid), "postgres": lambda: processes("postgres")}
             out = drive(base, passwords, seconds, pace, client_procs, watch, keep_alive)
         with Session(engine) as s:
@@ -160,7 +163,9 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold:
         "seconds": seconds,
         "pace_s": pace,
         "database": dialect,
-        "server": f"preflab serve --role web --workers {workers}" if separate else "waitress in the benchmark process",
+        "server": f"preflab serve --role web --workers {workers} --server {server}" if separate
+        else "waitress in the benchmark process",  # fmt: skip
+        "threads": threads,
         "web_processes": workers,
         "client_processes": client_procs,
         "client_connections": "one persistent per annotator" if keep_alive else "one per request",
@@ -185,7 +190,7 @@ def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold:
     name = (f"labels_paced_{pace:g}s" if pace else "labels_load") + ("_gold" if gold else "")
     name += "_keepalive" if keep_alive else ""
     if separate:
-        name += f"_{dialect}_w{workers}"
+        name += f"_{dialect}_w{workers}" + ("_waitress" if server == "waitress" else "")
     (out_dir / f"{name}.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
@@ -202,10 +207,12 @@ if __name__ == "__main__":
     ap.add_argument("--workers", type=int, default=1, help="web processes (gunicorn for more than 1)")
     ap.add_argument("--client-procs", type=int, default=2, help="processes the simulated annotators run in")
     ap.add_argument("--threads", type=int, default=8, help="server threads per web process")
+    ap.add_argument("--server", choices=("gunicorn", "waitress"), default=None, help="preflab serve's web server, "
+                    "in its own process (default: waitress in this process, unless --db / --workers)")  # fmt: skip
     ap.add_argument("--keep-alive", action="store_true", help="one persistent connection per annotator, as a "
                     "browser keeps (default: a new connection per request)")  # fmt: skip
     args = ap.parse_args()
     if args.pace < 0 or args.annotators < 1 or args.seconds <= 0 or args.workers < 1 or args.client_procs < 1:
         ap.error("--pace must be >= 0, --annotators, --workers, --client-procs >= 1, --seconds > 0")
     print(json.dumps(run(args.annotators, args.seconds, args.out, args.pace, args.gold, args.db, args.workers,
-                         args.client_procs, args.threads, args.keep_alive), indent=2))  # fmt: skip
+                         args.client_procs, args.threads, args.keep_alive, args.server), indent=2))  # fmt: skip

@@ -84,18 +84,28 @@ class ServeProcess:
             if line.startswith("PrefLab role "):
                 self.ready = True
 
-    def children(self) -> list[int]:
-        """Pids of this process's live children (learners, render workers)."""
-        out = []
+    def children(self, of: int | None = None) -> list[int]:
+        """Pids of this process's live children (the web process, learners, render workers), or ``of``'s."""
+        of, out = of or self.proc.pid, []
         for d in Path("/proc").iterdir():
             if d.name.isdigit():
                 try:
                     stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
                 except OSError:
                     continue
-                if int(stat[1]) == self.proc.pid and stat[0] != "Z":
+                if int(stat[1]) == of and stat[0] != "Z":
                     out.append(int(d.name))
         return out
+
+    def web_pid(self) -> int | None:
+        """The gunicorn web process's pid (``app.runtime.prefork``), if serve runs one."""
+        for pid in self.children():
+            try:
+                if b"app.runtime.prefork" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                    return pid
+            except OSError:
+                continue
+        return None
 
     def stop(self, timeout: float = 120.0) -> int:
         """SIGTERM, wait; returns the exit code."""

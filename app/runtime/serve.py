@@ -3,12 +3,14 @@
 With no arguments: walker_walk, strapper, a human teacher, SQLite in the instance folder, the ``cpu``
 preset. It migrates the database, creates the first researcher (printing its one-time password) when
 there is none, creates the run (or reuses the newest unfinished one for the same env and method),
-starts waitress (several threads: several annotators at once) and the supervisor, prints the URL, and
-on Ctrl-C / SIGTERM stops everything: learners checkpoint and exit, render workers finish their clip.
+starts the web server (gunicorn's threaded worker in a child process, ``app.runtime.prefork``; waitress in
+this process where gunicorn is missing or with ``--server waitress``) and the supervisor, prints the URL,
+and on Ctrl-C / SIGTERM stops everything: learners checkpoint and exit, render workers finish their clip.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -26,6 +28,7 @@ from app.store.models import Annotator, Run
 
 FIRST_RESEARCHER = "researcher"
 ROLES = ("all", "web", "render", "learner")
+SERVERS = ("gunicorn", "waitress") if importlib.util.find_spec("gunicorn") else ("waitress",)
 UNFINISHED = ("created", "running", "stopped")
 
 
@@ -98,7 +101,7 @@ def build_config(env: str, method: str, overrides: tuple[str, ...]):
 @click.option("--host", default="127.0.0.1", show_default=True)
 @click.option("--port", default=5000, show_default=True, type=int, help="0 picks a free port.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Learner config field.")
-@click.option("--threads", default=8, show_default=True, help="Web server threads.")
+@click.option("--threads", default=8, show_default=True, help="Web server threads per web process.")
 @click.option(
     "--render-workers",
     default=min(2, os.cpu_count() or 1),
@@ -109,7 +112,10 @@ def build_config(env: str, method: str, overrides: tuple[str, ...]):
               help="Ready pairs to keep beyond those annotators hold: about the annotators labeling at once.")
 @click.option("--undo-seconds", default=20, show_default=True, help="Undo window; labels are used after it.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64),
-              help="Web processes; more than 1 runs them under gunicorn (pre-fork).")
+              help="Web processes (gunicorn's pre-fork server).")
+@click.option("--server", "server_name", type=click.Choice(SERVERS), default=SERVERS[0], show_default=True,
+              help="Web server: gunicorn's threaded worker in its own process (not on Windows), or waitress "
+                   "in this one (one process; 1.7x the CPU per label on SQLite, docs/benchmarks.md).")
 @click.option(
     "--role", type=click.Choice(ROLES), default="all", show_default=True,
     help="all: everything here; web: the web server only; render: render workers only; learner: learners "
@@ -117,7 +123,7 @@ def build_config(env: str, method: str, overrides: tuple[str, ...]):
 )  # fmt: skip
 def serve_command(
     env, method, teacher, db_url, media_dir, host, port, overrides, threads, render_workers, render_ahead, undo_seconds,
-    workers, role,
+    workers, server_name, role,
 ) -> None:
     """Run PrefLab: web server, render worker(s) and the learner, until Ctrl-C / SIGTERM (``--role``: a part)."""
     from waitress import create_server
@@ -141,11 +147,12 @@ def serve_command(
         click.echo(f"first researcher: {FIRST_RESEARCHER}  one-time password: {password}")
     if role == "all":
         click.echo(f"run {run.id} ({run.env}, {run.method}, teacher {run.teacher}){' resumed' if reused else ''}")
-    if role in ("all", "web") and workers > 1:
-        return _serve_prefork(settings, engine, role, host, port, workers, threads, render_workers, render_ahead,
-                              undo_seconds)  # fmt: skip
+    if workers > 1 and server_name != "gunicorn":
+        raise click.UsageError("--workers > 1 needs --server gunicorn")
     server = web = sup = None
-    if role in ("all", "web"):
+    if role in ("all", "web") and server_name == "gunicorn":
+        engine.dispose()  # the web process has its own; this one keeps the supervisor's checks only
+    elif role in ("all", "web"):
         # With trusted proxies the app itself decides whose X-Forwarded-For to believe (app.web.proxy).
         server = create_server(app, host=host, port=port, threads=threads,
                                clear_untrusted_proxy_headers=not settings.trusted_proxies)  # fmt: skip
@@ -168,15 +175,19 @@ def serve_command(
         sup.start()
     if web is not None:
         web.start()
+    elif role in ("all", "web"):  # gunicorn: the web process prints the URL once it listens
+        from app.runtime.prefork import start_web
+
+        web = start_web(settings, host, port, workers, threads, role)
     if server is not None:
         url = f"http://{host}:{server.effective_port}/"
         click.echo(f"PrefLab serving on {url}  (pid {os.getpid()}; role {role}; Ctrl-C to stop)", color=False)
-    else:
+    elif web is None:
         click.echo(f"PrefLab role {role} on {engine.url.render_as_string(hide_password=True)} (pid {os.getpid()})")
     try:
         while not done[0]:
             time.sleep(0.2)
-            if web is not None and not web.is_alive():
+            if web is not None and not _alive(web):
                 raise click.ClickException("the web server stopped")
     finally:
         click.echo("stopping: learners checkpoint, render workers finish their clip ...", err=True)
@@ -184,38 +195,28 @@ def serve_command(
             sup.stop()
         if server is not None:
             server.close()
+        elif web is not None:
+            _stop_web(web)
         engine.dispose()
         click.echo("stopped", err=True)
 
 
 
-def _serve_prefork(settings, engine, role, host, port, workers, threads, render_workers, render_ahead,
-                   undo_seconds) -> None:  # fmt: skip
-    """The web part under gunicorn (its master in this process, ``workers`` forked web processes); with
-    ``--role all`` the supervisor's children too. gunicorn handles SIGTERM / SIGINT."""
-    from app import create_app
-    from app.runtime.prefork import run_gunicorn
-    from app.runtime.supervisor import Supervisor
+def _alive(web) -> bool:
+    return web.is_alive() if isinstance(web, threading.Thread) else web.poll() is None
 
-    engine.dispose()  # nothing of this process's pool may cross the fork
-    sup = None
-    if role == "all":
-        sup = Supervisor(settings.database_url, settings.instance_path, settings.media_dir,
-                         render_workers=render_workers, render_ahead=render_ahead, undo_seconds=undo_seconds,
-                         log=lambda m: click.echo(m, err=True))  # fmt: skip
-        sup.start()
 
-    def ready(url: str) -> None:
-        click.echo(f"PrefLab serving on {url}  (pid {os.getpid()}; role {role}; {workers} web processes)",
-                   color=False)  # fmt: skip
+def _stop_web(proc, grace_s: float = 40.0) -> None:
+    """SIGTERM the gunicorn web process (its workers finish their requests), SIGKILL after ``grace_s``."""
+    import subprocess
 
-    try:
-        run_gunicorn(lambda: create_app(settings), host, port, workers, threads, ready)
-    finally:
-        if sup is not None:
-            click.echo("stopping: learners checkpoint, render workers finish their clip ...", err=True)
-            sup.stop()
-        click.echo("stopped", err=True)
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 if __name__ == "__main__":

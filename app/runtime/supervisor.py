@@ -42,7 +42,7 @@ from app.store.models import Run
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _die_with_parent(nice: int = 0) -> None:  # pragma: no cover - runs in the child between fork and exec
+def die_with_parent(nice: int = 0) -> None:  # pragma: no cover - runs in the child between fork and exec
     if nice:
         os.nice(nice)  # here, not after Popen: the threads the child makes later inherit it
     try:
@@ -64,7 +64,7 @@ def spawn(args: list[str], log: Path, env: dict[str, str] | None = None, nice: i
             stdin=subprocess.DEVNULL,
             cwd=str(ROOT),
             env={**os.environ, **(env or {})},
-            preexec_fn=(lambda: _die_with_parent(nice)) if sys.platform.startswith("linux") else None,
+            preexec_fn=(lambda: die_with_parent(nice)) if sys.platform.startswith("linux") else None,
         )
 
 

@@ -153,7 +153,8 @@ def test_serve_label_kill_resume(tmp_path):
         assert len(content) == len(rows) == 6  # no pair posted twice
         assert len(set(acked)) == 6
         children = srv.children()
-        assert len(children) == 1 + min(2, os.cpu_count() or 1)  # the learner and the default render workers
+        # the web process, the learner and the default render workers
+        assert len(children) == 2 + min(2, os.cpu_count() or 1) and srv.web_pid() in children
     finally:
         code = srv.stop()
     assert code == 0, "\n".join(srv.lines[-30:])

@@ -241,7 +241,9 @@ def test_serve_role_web_runs_the_web_server_only(tmp_path):
         assert requests.get(srv.url + "/healthz", timeout=10).json() == {"ok": True}
         assert srv.password  # the first researcher is made by a web process
         time.sleep(2)
-        assert srv.children() == []  # nothing spawned
+        web = srv.web_pid()
+        assert web is not None and srv.children() == [web]  # the web process, nothing else spawned
+        assert len(srv.children(of=web)) == 1  # gunicorn's master and its one worker
         assert any("role web" in line for line in srv.lines)
     finally:
         assert srv.stop() == 0
@@ -257,7 +259,9 @@ def test_serve_with_several_web_workers_shares_sessions_across_them(tmp_path):
 
     srv = ServeProcess(tmp_path / "instance", ["--role", "web", "--workers", "2"]).start()
     try:
-        workers = wait_for(lambda: len(srv.children()) == 2 and srv.children(), timeout=60, what="2 workers")
+        web = wait_for(srv.web_pid, timeout=30, what="the web process")
+        workers = wait_for(lambda: len(srv.children(of=web)) == 2 and srv.children(of=web), timeout=60,
+                           what="2 workers")  # fmt: skip
         import requests
 
         researcher = Client(srv.url).login("researcher", srv.password)
@@ -267,4 +271,44 @@ def test_serve_with_several_web_workers_shares_sessions_across_them(tmp_path):
         assert answered == [200] * 30 and len(workers) == 2
     finally:
         assert srv.stop() == 0
-    assert not srv.children()
+    assert not srv.children() and not any(os.path.exists(f"/proc/{p}") for p in workers)
+
+
+def test_kill9_of_serve_takes_its_web_process_along(tmp_path):
+    """A kill -9 of ``preflab serve`` leaves no web process behind holding the port (PR_SET_PDEATHSIG on
+    gunicorn's master, which then stops its worker)."""
+    import requests
+
+    from app.bench.serve import ServeProcess
+
+    srv = ServeProcess(tmp_path / "instance", ["--role", "web"]).start()
+    web = wait_for(srv.web_pid, timeout=30, what="the web process")
+    (worker,) = wait_for(lambda: srv.children(of=web), timeout=30, what="its worker")
+    assert requests.get(srv.url + "/healthz", timeout=10).status_code == 200
+    os.kill(srv.proc.pid, signal.SIGKILL)
+    srv.proc.wait()
+    srv._reader.join(30)  # the pipe's last lines, then close it (stop() is not called)
+    srv.proc.stdout.close()
+    wait_for(lambda: not any(os.path.exists(f"/proc/{p}") for p in (web, worker)), timeout=60, what="web gone")
+    with pytest.raises(requests.ConnectionError):
+        requests.get(srv.url + "/healthz", timeout=5)
+
+
+def test_serve_with_waitress_keeps_the_web_server_in_its_own_process(tmp_path):
+    """``--server waitress`` (gunicorn's absence on Windows picks it too): the web server is a thread of
+    serve, no process is spawned for it; more than one web process then is a usage error."""
+    import requests
+
+    from app.bench.serve import ServeProcess
+
+    srv = ServeProcess(tmp_path / "instance", ["--role", "web", "--server", "waitress"]).start()
+    try:
+        assert requests.get(srv.url + "/healthz", timeout=10).json() == {"ok": True}
+        time.sleep(1)
+        assert srv.children() == []
+    finally:
+        assert srv.stop() == 0
+    bad = subprocess.run([sys.executable, "-m", "app.runtime.serve", "--role", "web", "--server", "waitress",
+                          "--workers", "2", "--port", "0"], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "PREFLAB_INSTANCE": str(tmp_path / "other")})  # fmt: skip
+    assert bad.returncode == 2 and "--workers > 1 needs --server gunicorn" in bad.stderr
