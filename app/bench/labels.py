@@ -6,11 +6,11 @@ with p50/p95 latency of both calls and whether any label was lost (201 without a
 Saturating by default (each annotator asks again at once); ``--pace S`` has each one answer every S
 seconds (starts spread over the first S), the load of real people.
 
-``--db URL`` (any SQLAlchemy URL; ``--db pg`` starts a throwaway PostgreSQL, ``app.bench.pg``),
-``--workers N`` or ``--server gunicorn|waitress`` run the server as its own process, ``preflab serve
---role web --workers N --server S`` (what ``preflab serve`` runs; on the temp SQLite file unless
-``--db``), with the annotators in ``--client-procs`` processes (``app.bench.load_client``): the
-multi-host setup of docs/deploy.md on one machine.
+The server is what ``preflab serve`` runs, in its own process: ``preflab serve --role web --workers N
+--server gunicorn|waitress`` (default gunicorn, 1 worker) on the temp SQLite file or ``--db URL`` (any
+SQLAlchemy URL; ``--db pg`` starts a throwaway PostgreSQL, ``app.bench.pg``), with the annotators in
+``--client-procs`` processes (``app.bench.load_client``): the multi-host setup of docs/deploy.md on one
+machine. ``--server in-process`` runs waitress in this process instead (the first release's setup).
 """
 
 from __future__ import annotations
@@ -112,13 +112,15 @@ def _served(inst: Path, url: str, workers: int, threads: int, server: str):
 
 def run(annotators: int, seconds: float, out_dir: Path, pace: float = 0.0, gold: bool = False,
         db_url: str | None = None, workers: int = 1, client_procs: int = 1, threads: int = 8,
-        keep_alive: bool = False, server: str | None = None) -> dict:  # fmt: skip
+        keep_alive: bool = False, server: str = "in-process") -> dict:  # fmt: skip
     """Run the load check and return (and write) its summary (``pace`` > 0: one label per ``pace`` s each;
-    ``gold``: with qualification and gold pairs, see ``_seed``; ``db_url``, ``workers`` > 1 or ``server``:
-    ``preflab serve`` in its own process on that database, ``pg`` a throwaway PostgreSQL)."""
+    ``gold``: with qualification and gold pairs, see ``_seed``; ``server`` gunicorn / waitress, or a
+    ``db_url`` or ``workers`` > 1: ``preflab serve`` in its own process on that database, ``pg`` a throwaway
+    PostgreSQL; in-process: waitress in this one)."""
     inst = Path(tempfile.mkdtemp(prefix="preflab-load-"))
-    separate = db_url is not None or workers > 1 or server is not None
-    server = server or "gunicorn"
+    if server == "in-process" and (db_url is not None or workers > 1):
+        server = "gunicorn"
+    separate = server != "in-process"
     with ExitStack() as stack:
         if db_url == "pg":
             from app.bench.pg import temporary_postgres
@@ -207,8 +209,8 @@ if __name__ == "__main__":
     ap.add_argument("--workers", type=int, default=1, help="web processes (gunicorn for more than 1)")
     ap.add_argument("--client-procs", type=int, default=2, help="processes the simulated annotators run in")
     ap.add_argument("--threads", type=int, default=8, help="server threads per web process")
-    ap.add_argument("--server", choices=("gunicorn", "waitress"), default=None, help="preflab serve's web server, "
-                    "in its own process (default: waitress in this process, unless --db / --workers)")  # fmt: skip
+    ap.add_argument("--server", choices=("gunicorn", "waitress", "in-process"), default="gunicorn",
+                    help="preflab serve's web server in its own process, or waitress in this one")  # fmt: skip
     ap.add_argument("--keep-alive", action="store_true", help="one persistent connection per annotator, as a "
                     "browser keeps (default: a new connection per request)")  # fmt: skip
     args = ap.parse_args()

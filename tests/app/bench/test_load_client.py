@@ -1,4 +1,5 @@
-"""The label load benchmark's clients (app/bench/load_client.py) against the real app under waitress."""
+"""The label load benchmark's clients (app/bench/load_client.py) against the real app: waitress in the
+benchmark's process, and ``preflab serve``'s own web process (gunicorn)."""
 
 import pytest
 
@@ -14,3 +15,12 @@ def test_both_clients_label_through_the_real_server_and_lose_nothing(tmp_path, k
     assert out["label_rows"] == out["labels_201"] and out["lost"] == 0 and out["pairs_labeled_twice"] == 0
     assert out["client_connections"] == ("one persistent per annotator" if keep_alive else "one per request")
     assert (tmp_path / ("labels_load_keepalive.json" if keep_alive else "labels_load.json")).exists()
+
+
+def test_the_benchmark_drives_what_preflab_serve_runs(tmp_path):
+    """``--server gunicorn`` (the command line's default): ``preflab serve --role web`` in its own process
+    on the temp SQLite file; its web CPU is counted over its descendants (the gunicorn worker)."""
+    out = run(annotators=3, seconds=2, out_dir=tmp_path, client_procs=1, server="gunicorn")
+    assert out["server"] == "preflab serve --role web --workers 1 --server gunicorn"
+    assert out["labels_201"] > 10 and out["lost"] == 0 and out["pairs_labeled_twice"] == 0
+    assert out["cpu_s"]["web"] > 0 and (tmp_path / "labels_load_sqlite_w1.json").exists()
