@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import http.cookiejar
 import json
+import os
 import re
+import signal
 import socket
 import sqlite3
 import subprocess
@@ -28,16 +30,28 @@ from app.store.engine import transact
 from app.store.models import Label, Pair
 from tests.app.conftest import account_id, shown_choice
 
-SERVER = textwrap.dedent(
-    """
-    import sys
-    from waitress import serve
-    from app import create_app
-    from app.config import Settings
-    serve(create_app(Settings(instance_path=sys.argv[1], secret_key="k")), host="127.0.0.1",
-          port=int(sys.argv[2]), threads=2)
-    """
-)
+SERVERS = {  # the two web servers preflab serve can run (app.runtime.prefork: gunicorn's master + 1 worker)
+    "waitress": textwrap.dedent(
+        """
+        import sys
+        from waitress import serve
+        from app import create_app
+        from app.config import Settings
+        serve(create_app(Settings(instance_path=sys.argv[1], secret_key="k")), host="127.0.0.1",
+              port=int(sys.argv[2]), threads=2)
+        """
+    ),
+    "gunicorn": textwrap.dedent(
+        """
+        import sys
+        from app import create_app
+        from app.config import Settings
+        from app.runtime.prefork import run_gunicorn
+        run_gunicorn(lambda: create_app(Settings(instance_path=sys.argv[1], secret_key="k")), "127.0.0.1",
+                     int(sys.argv[2]), 1, 2, lambda url: None)
+        """
+    ),
+}
 
 
 def _free_port() -> int:
@@ -46,16 +60,18 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_label_committed_before_201_survives_kill9(app, add_pairs, make_user, settings):
-    """RELIABILITY 13: kill -9 the server right after a 201; the row is in the file."""
+@pytest.mark.parametrize("server", sorted(SERVERS))
+def test_label_committed_before_201_survives_kill9(app, add_pairs, make_user, settings, server):
+    """RELIABILITY 13: kill -9 the server (every process of it) right after a 201; the row is in the file."""
     (pid,) = add_pairs(1)
     acct = make_user("ann")
     port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-c", SERVER, str(settings.instance_path), str(port)])
+    proc = subprocess.Popen([sys.executable, "-c", SERVERS[server], str(settings.instance_path), str(port)],
+                            start_new_session=True)  # fmt: skip
     try:
         base = f"http://127.0.0.1:{port}"
         opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(http.cookiejar.CookieJar()))
-        for _ in range(100):
+        for _ in range(300):  # up to 30 s: gunicorn boots its worker first
             try:
                 page = opener.open(base + "/login").read().decode()
                 break
@@ -75,7 +91,7 @@ def test_label_committed_before_201_survives_kill9(app, add_pairs, make_user, se
         )
         assert opener.open(req).status == 201
     finally:
-        proc.kill()  # SIGKILL: no shutdown hooks, no chance to flush anything late
+        os.killpg(proc.pid, signal.SIGKILL)  # no shutdown hooks, no chance to flush anything late
         proc.wait()
     con = sqlite3.connect(app.extensions["preflab.engine"].url.database)
     stored = shown_choice("k", account_id(app, "ann"), pid, "right")  # "right" as pressed, in the learner's order
