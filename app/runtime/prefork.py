@@ -4,7 +4,7 @@
 ``--workers`` forked web processes under it, each with ``--threads`` threads. One process is the
 default, not only for ``--workers`` > 1: gunicorn's threaded worker waits on ``selectors`` (only the
 sockets that are ready), where waitress walks every open connection on each wake-up; one gunicorn
-process labels ~1.7x what 8 waitress threads do on SQLite (docs/benchmarks.md, issue 28).
+process labels ~1.5x what 8 waitress threads do on SQLite (186 against 125 labels/s, docs/benchmarks.md).
 
 The master runs in a child of ``serve``, never in ``serve`` itself: gunicorn reaps *every* child of its
 process on SIGCHLD, and would take the supervisor's learners' exit codes (a kill -9'd learner would look

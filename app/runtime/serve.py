@@ -115,7 +115,7 @@ def build_config(env: str, method: str, overrides: tuple[str, ...]):
               help="Web processes (gunicorn's pre-fork server).")
 @click.option("--server", "server_name", type=click.Choice(SERVERS), default=SERVERS[0], show_default=True,
               help="Web server: gunicorn's threaded worker in its own process (not on Windows), or waitress "
-                   "in this one (one process; 1.7x the CPU per label on SQLite, docs/benchmarks.md).")
+                   "in this one (one process; ~1.5x the CPU per label on SQLite, docs/benchmarks.md).")
 @click.option(
     "--role", type=click.Choice(ROLES), default="all", show_default=True,
     help="all: everything here; web: the web server only; render: render workers only; learner: learners "
