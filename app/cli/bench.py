@@ -47,8 +47,10 @@ def returns_command(study, out, arms, seeds, jobs, report_only, minutes, device)
                             report_only, minutes=minutes, device=device)  # fmt: skip
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
+    for run, why in summary.get("incomplete", {}).items():
+        click.echo(f"warning: {run} is run again: {why}", err=True)
     left = "; ".join(f"{k} at step {v:,}" for k, v in summary["unfinished"].items())
-    click.echo(f"{len(summary['runs'])} runs in the journal; report in {out}/table.md"
+    click.echo(f"{len(summary['runs'])} complete runs in the journal; report in {out}/table.md"
                + (f"; unfinished (same command goes on): {left}" if left else ""))
 
 

@@ -157,6 +157,18 @@ def read_journal(out: Path) -> dict[tuple[str, int], dict]:
     return entries
 
 
+def missing_evals(records: list[dict], steps: int, every: int) -> list[int]:
+    """Evaluation steps a finished run's records lack. Not empty means records were lost (a metrics file
+    replaced on disk under the running study, e.g. by a git checkout): such a run is run again."""
+    want = (set(range(every, steps + 1, every)) | {steps}) if every else set()
+    return sorted(want - {r["env_step"] for r in records if r.get("event") == "eval"})
+
+
+def _incomplete(study: Study, arm: Arm, seed: int, entry: dict) -> list[int]:
+    loop = arm_config(study, arm, seed, threads=1).loop
+    return missing_evals(entry["result"].get("records", []), loop.steps, loop.eval_every)
+
+
 def _append(out: Path, entry: dict) -> None:
     with open(out / "runs.jsonl", "a") as f:  # one line per run, flushed and synced before the next
         f.write(json.dumps(entry, sort_keys=True) + "\n")
@@ -210,6 +222,9 @@ def _study_worker(cfg: RunConfig, run_dir: str, deadline: float | None, slice_st
     if learner.step_count < cfg.loop.steps:
         return {"unfinished": learner.step_count}
     records = [json.loads(x) for x in part.read_text().splitlines() if x]
+    if gap := missing_evals(records, cfg.loop.steps, cfg.loop.eval_every):
+        shutil.rmtree(folder, ignore_errors=True)  # its checkpoints would resume past the lost records
+        return {"restart": f"its metrics lack the evaluations at env steps {gap[:4]}{' ...' if len(gap) > 4 else ''}"}
     acc = learner.last_accuracy
     return {"method": cfg.loop.method, "seed": cfg.loop.seed, "steps": learner.step_count, **spent,
             "steps_per_s": learner.step_count / max(1e-9, spent["wall_s"] - spent["eval_s"]),
@@ -230,7 +245,7 @@ def run_study(name: str, out: str | Path, arms: list[str] | None = None, seeds: 
     chosen = study_arms(study, arms)
     seeds = list(study.seeds) if seeds is None else seeds
     journal = read_journal(out)
-    todo = []
+    todo, incomplete = [], {}
     for seed in seeds:
         for arm in chosen:
             cfg = arm_config(study, arm, seed, threads=1)
@@ -239,6 +254,9 @@ def run_study(name: str, out: str | Path, arms: list[str] | None = None, seeds: 
             if done is not None and done["fingerprint"] != fp:
                 raise ValueError(f"{out / 'runs.jsonl'} holds {arm.name} seed {seed} with another config "
                                  "(use another --out, or delete that line)")  # fmt: skip
+            if done is not None and (gap := _incomplete(study, arm, seed, done)):
+                incomplete[f"{arm.name} {seed}"] = f"journal line lacks the evaluations at env steps {gap[:4]}"
+                done = None  # run again; the new line supersedes it (read_journal keeps the last)
             if done is None and not report_only:
                 todo.append((arm, seed, cfg, fp))
     unfinished: dict[str, int] = {}
@@ -253,12 +271,16 @@ def run_study(name: str, out: str | Path, arms: list[str] | None = None, seeds: 
         for (arm_name, seed), result in _run_local(tasks, jobs, study.steps * len(todo), show_progress):
             if isinstance(result, Exception):
                 raise RuntimeError(f"{arm_name} seed {seed} failed: {result}") from result
+            if "restart" in result:
+                incomplete[f"{arm_name} {seed}"] = result["restart"]
+                unfinished[f"{arm_name} {seed}"] = 0
+                continue
             if "unfinished" in result:
                 unfinished[f"{arm_name} {seed}"] = result["unfinished"]
                 continue
             _append(out, {"arm": arm_name, "seed": seed, "fingerprint": fps[(arm_name, seed)], "result": result})
             shutil.rmtree(_partial(out, arm_name, seed, fps[(arm_name, seed)]), ignore_errors=True)
-    return {**write_report(study, name, out), "unfinished": unfinished}
+    return {**write_report(study, name, out), "unfinished": unfinished, "incomplete": incomplete}
 
 
 def _partial(out: Path, arm: str, seed: int, fp: str) -> Path:
@@ -269,7 +291,8 @@ def _partial(out: Path, arm: str, seed: int, fp: str) -> Path:
 def write_report(study: Study, name: str, out: Path) -> dict:
     """summary.json, table.md and eval.png from the journal; runs are named by arm, not by method."""
     journal = read_journal(out)
-    order = [(a.name, s) for s in study.seeds for a in study.arms if (a.name, s) in journal]
+    order = [(a.name, s) for s in study.seeds for a in study.arms
+             if (a.name, s) in journal and not _incomplete(study, a, s, journal[(a.name, s)])]  # fmt: skip
     runs, records = [], []
     for arm, seed in order:
         result = dict(journal[(arm, seed)]["result"])

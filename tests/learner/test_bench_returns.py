@@ -28,7 +28,7 @@ def test_a_study_runs_in_slices_and_reports_from_its_journal(tmp_path):
     assert (tmp_path / "eval.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # --report-only runs nothing and writes the same summary
     again_summary = run_study("tiny", tmp_path, study=STUDY, report_only=True, show_progress=False)
-    assert again_summary.pop("unfinished") == {}
+    assert again_summary.pop("unfinished") == {} and again_summary.pop("incomplete") == {}
     assert again_summary == json.loads((tmp_path / "summary.json").read_text())
     # A journal made with another config is refused, naming the run
     changed = Study(**{**STUDY.__dict__, "sets": (*TINY, "hidden_dim=8")})
@@ -112,3 +112,24 @@ def test_a_run_whose_turn_comes_after_the_slice_ends_leaves_nothing(tmp_path):
     cfg = arm_config(STUDY, STUDY.arms[0], 0, 1)
     assert _study_worker(cfg, str(tmp_path / "late"), time.time() - 1) == {"unfinished": 0}
     assert not (tmp_path / "late").exists()  # no empty folder, no step-0 checkpoint to commit
+
+
+def test_a_journaled_run_with_lost_evaluations_is_left_out_and_run_again(tmp_path):
+    """A metrics file replaced under a running study (a git checkout) loses what was written since; the
+    run still finishes, but its curve has a hole: the report must not read it, the next slice reruns it."""
+    from learner.bench.returns import missing_evals, write_report
+
+    assert missing_evals([{"event": "eval", "env_step": s} for s in (200, 300)], 300, 200) == []
+    assert missing_evals([{"event": "eval", "env_step": 200}], 300, 200) == [300]
+    assert missing_evals([], 300, 0) == []  # no evaluation asked for, none missing
+    cfg = arm_config(STUDY, STUDY.arms[0], 0, threads=1)
+    lone = {"event": "eval", "env_step": 200, "episode_return": 1.0, "labels_used": 0}
+    holed = {"arm": "sac", "seed": 0, "fingerprint": fingerprint(cfg),
+             "result": {"method": "sac", "seed": 0, "records": [lone]}}  # fmt: skip
+    (tmp_path / "runs.jsonl").write_text(json.dumps(holed) + "\n")
+    assert write_report(STUDY, "tiny", tmp_path)["runs"] == []  # not read as a finished run
+    summary = run_study("tiny", tmp_path, arms=["sac"], seeds=[0], study=STUDY, jobs=1, show_progress=False)
+    assert summary["incomplete"] == {"sac 0": "journal line lacks the evaluations at env steps [300]"}
+    assert [(r["method"], r["seed"]) for r in summary["runs"]] == [("sac", 0)]  # run again, the new line read
+    assert [e["env_step"] for e in summary["runs"][0]["eval"]] == [200, 300]
+    assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 2
