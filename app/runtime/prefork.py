@@ -24,14 +24,12 @@ from pathlib import Path
 
 from app.config import Settings
 
-ROOT = Path(__file__).resolve().parents[2]
-
 
 def start_web(settings: Settings, host: str, port: int, workers: int, threads: int, role: str) -> subprocess.Popen:
     """Start the web process (stdout / stderr shared with this one: it prints the URL when listening),
     tied to this process's life (``PR_SET_PDEATHSIG``) and out of the terminal's Ctrl-C (``serve``
     stops it with SIGTERM: gunicorn's graceful stop)."""
-    from app.runtime.supervisor import die_with_parent
+    from app.runtime.supervisor import ROOT, die_with_parent
 
     args = ["--db", settings.database_url, "--instance", str(settings.instance_path), "--media",
             str(settings.media_dir), "--undo-seconds", str(settings.undo_seconds), "--host", host, "--port",

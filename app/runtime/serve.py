@@ -201,7 +201,6 @@ def serve_command(
         click.echo("stopped", err=True)
 
 
-
 def _alive(web) -> bool:
     return web.is_alive() if isinstance(web, threading.Thread) else web.poll() is None
 
